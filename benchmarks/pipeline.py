@@ -9,16 +9,21 @@ records/s (all views, with and without RangePost num_sub=3). The peer measured i
 same run is one bare `projection.rasterize` of a full scan at the same size: a training
 record costs at least two of them. Target: >= 40 training records/s at 64x2048.
 Wall time and this process's CPU time are both printed (the machine may be shared).
+The loader tunes the allocator in every process that builds records
+(rangeformer_jax.data.allocator); `--allocator default` undoes that for comparison
+(set before anything runs, so the peer is measured under the same allocator).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import time
 
 import numpy as np
 
+from rangeformer_jax.data import allocator
 from rangeformer_jax.data import pipeline as PL
 from rangeformer_jax.data import projection as P
 from rangeformer_jax.data import semantic_kitti as sk
@@ -47,7 +52,12 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--root", default=str(ROOT))
     ap.add_argument("--reps", type=int, default=30)
+    ap.add_argument("--allocator", choices=("tuned", "default"), default="tuned")
     args = ap.parse_args()
+    if args.allocator == "default":
+        os.environ["RANGEFORMER_MALLOC"] = "default"
+    tuned = allocator.tune_allocator()
+    print(f"allocator: {'tuned (mmap/trim thresholds raised)' if tuned else 'glibc default'}")
     records = sk.scan_index(args.root, ("00",), require_labels=True)
     scans = [sk.load_record(r) for r in records]
     print(f"{len(records)} scans, {[len(s['points']) for s in scans]} points, reps={args.reps}")
@@ -72,6 +82,14 @@ def main() -> None:
         loader = PL.make_train_loader(d, 1, seed=0, num_workers=0, process=(0, 1))
         w, c = _timed(lambda i, it=loader: next(it), args.reps)
         row(f"train record {label} (grain, 0 workers)", w, c, pw)
+        loader = PL.make_train_loader(d, 1, seed=0, num_workers=1, process=(0, 1))
+        try:
+            for _ in range(3):  # worker start-up and its prefetch buffer
+                next(loader)
+            w, c = _timed(lambda i, it=loader: next(it), 2 * args.reps)
+        finally:
+            loader.close()
+        row(f"train record {label} (grain, 1 worker process)", w, c, pw)
         d.augment = False
         tr = PL.TrainTransform(d, records, seed=0)
         w, c = _timed(lambda i, tr=tr: tr.example(i % len(records), 0), args.reps)

@@ -1,11 +1,14 @@
 """Rasterization speed against the peers' method, and the occupancy trade-off (paper Fig. 2).
 
     python benchmarks/projection.py [--data ../shared/data/semantickitti] [--repeats 30]
+        [--allocator tuned|default]
 
 Peers (RangeNet++, CENet, FIDNet) sort the points by descending depth and write them in
 that order with fancy indexing, so the closest point is written last. Ours is one
 scatter-min over packed (depth, index) keys with no sort. Both run here, on the same
 scans, in the same process; the script prints per-scan times and the ratio.
+`--allocator tuned` (default, what the data loader does) keeps freed buffers in the heap
+(rangeformer_jax.data.allocator) for both; `default` leaves glibc's settings.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import numpy as np
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from rangeformer_jax.data import allocator  # noqa: E402
 from rangeformer_jax.data import projection as P  # noqa: E402
 from rangeformer_jax.data import semantic_kitti as sk  # noqa: E402
 
@@ -64,7 +68,10 @@ def main(argv=None):
     parser.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "semantickitti"))
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--plot", default=str(REPO / "benchmarks" / "occupancy.png"))
+    parser.add_argument("--allocator", choices=("tuned", "default"), default="tuned")
     args = parser.parse_args(argv)
+    tuned = args.allocator == "tuned" and allocator.tune_allocator()
+    print(f"allocator: {'tuned (mmap/trim thresholds raised)' if tuned else 'glibc default'}")
 
     records = sk.scan_index(args.data, ["00"])
     scans = [sk.read_scan(r.scan_path) for r in records]

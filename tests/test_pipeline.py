@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import sys
+
 import numpy as np
 import pytest
 
@@ -96,6 +99,31 @@ def test_same_seed_same_batches_with_0_and_2_workers(synthetic_root):
     tr = PL.TrainTransform(d, PL.scan_records(d, "train", True), seed=3)
     assert _same([tr.example(0, 0)], [tr.example(0, 0)])
     assert not _same([tr.example(0, 0)], [tr.example(0, 1)])
+
+
+def test_each_epoch_visits_every_scan_once_in_its_own_order(synthetic_root):
+    d = _config(synthetic_root)
+    records = PL.scan_records(d, "train", True) * 10  # 30 entries: orders can differ
+    tr = PL.TrainTransform(d, records, seed=0)
+    n = len(records)
+    epochs = [[tr.scan_at(e * n + i) for i in range(n)] for e in range(3)]
+    for e, visits in enumerate(epochs):
+        assert sorted(i for i, _ in visits) == list(range(n))
+        assert {ep for _, ep in visits} == {e}
+    orders = [tuple(i for i, _ in visits) for visits in epochs]
+    assert len(set(orders)) == 3 and orders[0] != tuple(range(n))
+    d.shuffle = False
+    plain = PL.TrainTransform(d, records, seed=0)
+    assert [plain.scan_at(n + i) for i in range(n)] == [(i, 1) for i in range(n)]
+
+
+def test_tune_allocator_is_idempotent():
+    from rangeformer_jax.data import allocator
+
+    first = allocator.tune_allocator()
+    assert allocator.tune_allocator() == first == allocator.is_tuned()
+    if sys.platform.startswith("linux") and os.environ.get("RANGEFORMER_MALLOC") != "default":
+        assert first, "glibc mallopt should be reachable on Linux"
 
 
 def test_iterator_state_restore_gives_identical_next_batches(synthetic_root):

@@ -55,6 +55,7 @@ import grain
 import ml_collections
 import numpy as np
 
+from rangeformer_jax.data import allocator
 from rangeformer_jax.data import augment as A
 from rangeformer_jax.data import labels as L
 from rangeformer_jax.data import nuscenes as nu
@@ -302,12 +303,20 @@ def _rasterize_pair(opts: _TrainOptions, rec: dict, rng, view: int) -> dict:
     return out
 
 
+@functools.lru_cache(maxsize=4)
+def _epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
+    # Our own per-epoch shuffle: grain's index_shuffle cost ~7 ms per record.
+    seq = np.random.SeedSequence([int(seed), int(epoch), 0x5EED])
+    return np.random.default_rng(seq).permutation(n)
+
+
 class TrainTransform:
     """(global stream position k, scan index) -> one training example (numpy dict)."""
 
     def __init__(self, data, records: Sequence, seed: int):
         self.opts = _TrainOptions.from_config(data, seed)
         self.records = list(records)
+        self.shuffle = bool(data.shuffle)
         self.mean, self.std = _norm_stats(data)
 
     def _read(self, index: int) -> dict:
@@ -346,8 +355,19 @@ class TrainTransform:
             out.update(instance=inst, heatmap=heat, offset=off, thing_mask=thing)
         return out
 
-    def __call__(self, k: int, index) -> dict:
-        return self.example(int(index), int(k) // len(self.records))
+    def scan_at(self, k: int) -> tuple[int, int]:
+        """(scan index, epoch) at global stream position k: epoch k // n visits the scans
+        in its own seeded permutation (identity without shuffling)."""
+        n = len(self.records)
+        epoch = int(k) // n
+        if not self.shuffle:
+            return int(k) % n, epoch
+        return int(_epoch_permutation(self.opts.seed, epoch, n)[int(k) % n]), epoch
+
+    def __call__(self, k: int, _element=None) -> dict:
+        allocator.tune_allocator()  # once per process, grain workers included
+        index, epoch = self.scan_at(k)
+        return self.example(index, epoch)
 
 
 class TrainLoader:
@@ -432,10 +452,8 @@ def make_train_dataset(
         )
     records = scan_records(data, "train", require_labels=True)
     n = len(records)
-    ds = grain.MapDataset.range(n)
-    if data.shuffle:
-        ds = ds.shuffle(seed=seed % 2**32)
-    ds = ds.repeat(None).map_with_index(TrainTransform(data, records, seed))
+    # Position k of the infinite stream -> (scan, epoch) inside TrainTransform.scan_at.
+    ds = grain.MapDataset.range(n).repeat(None).map_with_index(TrainTransform(data, records, seed))
     ds = ds[p_index::p_count].batch(batch_size // p_count, drop_remainder=True)
     return ds, n, max(1, n // batch_size)
 
@@ -472,6 +490,7 @@ def eval_record(
     Points that cannot be placed (non-finite, origin) get point_view = -1.
     """
     _check_dataset(data)
+    allocator.tune_allocator()
     points = np.asarray(points)
     n = points.shape[0]
     n_max = int(data.n_max)

@@ -106,7 +106,8 @@ def spherical_coords(
       (0 for invalid points); valid (N,) bool.
     """
     points = _check_points(points)
-    x, y, z, intensity = np.ascontiguousarray(points[:, :4].T, dtype=np.float32)
+    # Always a copy (z is divided in place below, and `points` may be Fortran-ordered).
+    x, y, z, intensity = np.array(points[:, :4].T, dtype=np.float32, order="C")
     with np.errstate(over="ignore", invalid="ignore"):
         depth = x * x
         depth += y * y
@@ -123,7 +124,9 @@ def spherical_coords(
     u = np.arctan2(y, x)
     u *= np.float32(-0.5 * width / np.pi)
     u += np.float32(0.5 * width)
-    with np.errstate(invalid="ignore", divide="ignore"):
+    if all_valid:
+        sin_pitch = np.divide(z, depth, out=z)
+    else:
         sin_pitch = np.divide(z, depth, out=np.zeros_like(z), where=depth > 0)
     np.clip(sin_pitch, -1, 1, out=sin_pitch)
     v = np.arcsin(sin_pitch, out=sin_pitch)
@@ -133,8 +136,9 @@ def spherical_coords(
     # above fov_up) clamp to row 0 either way.
     u = u.astype(np.int32)
     v = v.astype(np.int32)
-    np.minimum(np.maximum(u, 0, out=u), width - 1, out=u)
-    np.minimum(np.maximum(v, 0, out=v), height - 1, out=v)
+    # u's argument lies in [0, W] (W only at yaw = -pi), so only the top needs clamping.
+    np.minimum(u, width - 1, out=u)
+    np.clip(v, 0, height - 1, out=v)
     if not all_valid:
         u[~valid] = -1
         v[~valid] = -1
