@@ -36,6 +36,19 @@ def test_depthwise_conv_equals_lax_conv(k):
     )
 
 
+@pytest.mark.parametrize("k", [3, 5])
+def test_depthwise_conv_gradients_equal_lax_conv(k):
+    # depthwise_conv has a hand-written backward pass: check it against autodiff of lax.conv.
+    x = _rand(3, (2, 7, 9, 12))
+    kernel, bias, dy = _rand(4, (k, k, 1, 12)), _rand(5, (12,)), _rand(6, (2, 7, 9, 12))
+    loss = lambda f: lambda *a: jnp.sum(f(*a) * dy)
+    got = jax.grad(loss(L.depthwise_conv), argnums=(0, 1, 2))(x, kernel, bias)
+    want = jax.grad(loss(L.reference_depthwise_conv), argnums=(0, 1, 2))(x, kernel, bias)
+    for g, w_ in zip(got, want, strict=True):
+        assert g.shape == w_.shape
+        np.testing.assert_allclose(g, w_, rtol=1e-4, atol=1e-4)
+
+
 def test_patchify_conv_equals_lax_conv():
     for r, (h, w) in [(1, (4, 6)), (2, (8, 10)), (4, (10, 13)), (8, (16, 64))]:
         x = _rand(r, (2, h, w, 5))
@@ -103,19 +116,26 @@ def _naive_attention(p, x, heads, r):
     return lin(o, p["proj"]).reshape(b, h, w, c)
 
 
-def test_efficient_attention_matches_naive_and_chunking_is_exact():
+@pytest.mark.parametrize("impl", [None, "heads", "xla"])
+def test_efficient_attention_matches_naive_and_chunking_is_exact(impl):
     x = _rand(4, (2, 8, 12, 16))
-    mod = L.EfficientAttention(16, 2, sr_ratio=2)
+    mod = L.EfficientAttention(16, 2, sr_ratio=2, implementation=impl)
     params = mod.init(jax.random.key(0), x)["params"]
     params = jax.tree.map(lambda a: a + 0.05 * _rand(7, a.shape), params)
     got = mod.apply({"params": params}, x)
     np.testing.assert_allclose(got, _naive_attention(params, x, 2, 2), atol=1e-4)
     # query chunking (24 tokens per chunk, 4 chunks) computes the same function and gradient
-    chunked = L.EfficientAttention(16, 2, sr_ratio=2, query_chunk=24)
+    chunked = L.EfficientAttention(16, 2, sr_ratio=2, query_chunk=24, implementation=impl)
     np.testing.assert_allclose(chunked.apply({"params": params}, x), got, atol=1e-5)
     g1 = jax.jit(jax.grad(lambda p: (mod.apply({"params": p}, x) ** 2).sum()))(params)
     g2 = jax.jit(jax.grad(lambda p: (chunked.apply({"params": p}, x) ** 2).sum()))(params)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), g1, g2)
+
+
+def test_attention_rejects_unknown_implementation():
+    q = _rand(0, (1, 4, 2, 8))
+    with pytest.raises(ValueError, match="implementation"):
+        L.attention(q, q, q, implementation="flash")
 
 
 def test_chunk_size_divides():

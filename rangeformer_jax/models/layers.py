@@ -38,6 +38,9 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | None = Non
 
     x: ``[B, H, W, C]``; kernel: ``[k, k, 1, C]`` (``nn.Conv`` layout with
     ``feature_group_count=C``), k odd; bias: ``[C]``. Returns ``[B, H, W, C]``.
+    Grouped convolutions are slow on CPU; shifted adds fuse into one loop. The backward
+    pass is written by hand (`_dwconv`) so that the k*k shifted copies of the input are
+    never materialised at once (autodiff of the shifted adds keeps all of them alive).
     """
     k = kernel.shape[0]
     if kernel.shape[0] != kernel.shape[1] or k % 2 != 1 or kernel.shape[2] != 1:
@@ -48,18 +51,61 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | None = Non
         raise ValueError(
             f"depthwise_conv: kernel has {kernel.shape[3]} channels, x has {x.shape[-1]}"
         )
-    p = k // 2
-    h, w = x.shape[1], x.shape[2]
-    xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
-    kernel = kernel.astype(x.dtype)
-    out = None
-    for i in range(k):
-        for j in range(k):
-            term = xp[:, i : i + h, j : j + w, :] * kernel[i, j, 0]
-            out = term if out is None else out + term
+    out = _dwconv(x, kernel.astype(x.dtype)[:, :, 0, :])
     if bias is not None:
         out = out + bias.astype(x.dtype)
     return out
+
+
+def _shifted_sum(xp: jax.Array, kernel: jax.Array, h: int, w: int, flip: bool) -> jax.Array:
+    """sum_ij xp[:, i:i+h, j:j+w] * kernel[i, j] (kernel [k, k, C]; flipped: k-1-i, k-1-j)."""
+    k = kernel.shape[0]
+    out = None
+    for i in range(k):
+        for j in range(k):
+            kij = kernel[k - 1 - i, k - 1 - j] if flip else kernel[i, j]
+            term = xp[:, i : i + h, j : j + w, :] * kij
+            out = term if out is None else out + term
+    return out
+
+
+@jax.custom_vjp
+def _dwconv(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    p = kernel.shape[0] // 2
+    xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+    return _shifted_sum(xp, kernel, x.shape[1], x.shape[2], flip=False)
+
+
+def _dwconv_fwd(x, kernel):
+    return _dwconv(x, kernel), (x, kernel)
+
+
+def _dwconv_bwd(res, dy):
+    x, kernel = res
+    k = kernel.shape[0]
+    p = k // 2
+    h, w = x.shape[1], x.shape[2]
+    pad = ((0, 0), (p, p), (p, p), (0, 0))
+    # dx is the correlation of dy with the flipped kernel.
+    dx = _shifted_sum(jnp.pad(dy, pad), kernel, h, w, flip=True).astype(x.dtype)
+    # dkernel[i, j] = sum over (b, h, w) of xp[:, i:i+h, j:j+w] * dy: one fused reduction
+    # each, accumulated in float32.
+    xp = jnp.pad(x, pad)
+    dk = jnp.stack(
+        [
+            jnp.stack(
+                [
+                    jnp.sum(xp[:, i : i + h, j : j + w, :] * dy, (0, 1, 2), dtype=jnp.float32)
+                    for j in range(k)
+                ]
+            )
+            for i in range(k)
+        ]
+    )
+    return dx, dk.astype(kernel.dtype)
+
+
+_dwconv.defvjp(_dwconv_fwd, _dwconv_bwd)
 
 
 def reference_depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | None = None):
@@ -273,16 +319,71 @@ def _chunk_size(n: int, target: int) -> int:
     return best
 
 
+# Query-chunk size of the CPU attention path (cache-sized [chunk, S] logits per head).
+CPU_QUERY_CHUNK = 4096
+
+
+def _attend_heads(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """Softmax attention head by head with plain 2-D matmuls: q [T, N, D], k/v [S, N, D].
+
+    On CPU this is ~3x faster than ``jax.nn.dot_product_attention``'s XLA lowering, whose
+    batched [B, N] dot_generals run on strided head slices.
+    """
+    scale = jnp.asarray(q.shape[-1] ** -0.5, q.dtype)
+    outs = []
+    for n in range(q.shape[1]):
+        logits = (q[:, n, :] @ (k[:, n, :] * scale).T).astype(jnp.float32)
+        p = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
+        denom = jnp.sum(p, axis=-1, keepdims=True)
+        outs.append(((p.astype(v.dtype) @ v[:, n, :]) / denom.astype(v.dtype)))
+    return jnp.stack(outs, axis=1)
+
+
+def attention(
+    q: jax.Array,
+    k: jax.Array,
+    v: jax.Array,
+    implementation: str | None = None,
+    query_chunk: int | None = None,
+) -> jax.Array:
+    """softmax(q k^T / sqrt(D)) v for q ``[B, T, N, D]``, k/v ``[B, S, N, D]`` -> ``[B, T, N, D]``.
+
+    ``implementation``: None picks ``"heads"`` on CPU and ``jax.nn.dot_product_attention``'s
+    default (XLA, or cuDNN's fused kernel where it applies) elsewhere; "xla" / "cudnn" are
+    passed to ``dot_product_attention``; "heads" is :func:`_attend_heads` over query
+    chunks. ``query_chunk``: process at most that many queries at a time under
+    ``lax.map`` + ``jax.checkpoint``, so the [N, T, S] logits never exist whole (2 GB per
+    stage-1 block at 64x2048 in float32) and the backward recomputes them chunk by chunk.
+    """
+    if implementation is None:
+        implementation = "heads" if jax.default_backend() == "cpu" else None
+    b, t = q.shape[0], q.shape[1]
+    if implementation == "heads":
+        attend = lambda q_: jax.vmap(_attend_heads)(q_, k, v)
+        query_chunk = query_chunk or CPU_QUERY_CHUNK
+    elif implementation in (None, "xla", "cudnn"):
+        attend = lambda q_: jax.nn.dot_product_attention(q_, k, v, implementation=implementation)
+    else:
+        raise ValueError(
+            f"attention implementation: expected None, 'heads', 'xla' or 'cudnn', "
+            f"got {implementation!r}"
+        )
+    if query_chunk is None or t <= query_chunk:
+        return attend(q)
+    cs = _chunk_size(t, query_chunk)
+    qc = q.reshape(b, t // cs, cs, *q.shape[2:]).swapaxes(0, 1)
+    out = jax.lax.map(jax.checkpoint(attend), qc)
+    return out.swapaxes(0, 1).reshape(q.shape)
+
+
 class EfficientAttention(nn.Module):
     """Multi-head self-attention with keys/values reduced by R (PVT/SegFormer, paper Eq. 2).
 
     q = Linear(x); kv input = LayerNorm(Conv_{k=s=R}(x)) when R > 1; softmax(q k^T / sqrt(d)) v;
-    output Linear. Computed with ``jax.nn.dot_product_attention`` (fused kernels where the
-    backend has them). x ``[B, H, W, C]`` -> ``[B, H, W, C]``.
-
-    ``query_chunk``: if set and H*W exceeds it, queries are processed in chunks of (at most) that
-    many tokens under ``lax.map`` + ``jax.checkpoint``, so the ``[heads, T, S]`` logits are never
-    materialised whole (their float32 size is 2 GB per block at 64x2048 in stage 1).
+    output Linear. x ``[B, H, W, C]`` -> ``[B, H, W, C]``. The softmax attention is
+    :func:`attention`: ``jax.nn.dot_product_attention`` (fused kernels where the backend has
+    them) off CPU, a head-by-head chunked version on CPU; ``query_chunk`` bounds the logits'
+    memory (see there).
     """
 
     dim: int
@@ -317,20 +418,8 @@ class EfficientAttention(nn.Module):
         s = kv.shape[1] * kv.shape[2]
         k = dense("key")(kv).reshape(b, s, self.num_heads, hd)
         v = dense("value")(kv).reshape(b, s, self.num_heads, hd)
-
-        attend = lambda q_: jax.nn.dot_product_attention(
-            q_, k, v, implementation=self.implementation
-        )
-        t = h * w
-        if self.query_chunk is not None and t > self.query_chunk:
-            cs = _chunk_size(t, self.query_chunk)
-            qc = q.reshape(b, t // cs, cs, self.num_heads, hd).swapaxes(0, 1)
-            out = jax.lax.map(jax.checkpoint(attend), qc)
-            out = out.swapaxes(0, 1).reshape(b, t, self.num_heads, hd)
-        else:
-            out = attend(q)
-        out = out.reshape(b, h, w, self.dim)
-        return dense("proj")(out)
+        out = attention(q, k, v, self.implementation, self.query_chunk)
+        return dense("proj")(out.reshape(b, h, w, self.dim))
 
 
 class MixFFN(nn.Module):
