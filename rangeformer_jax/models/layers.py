@@ -335,7 +335,7 @@ def _attend_heads(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
         logits = (q[:, n, :] @ (k[:, n, :] * scale).T).astype(jnp.float32)
         p = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
         denom = jnp.sum(p, axis=-1, keepdims=True)
-        outs.append(((p.astype(v.dtype) @ v[:, n, :]) / denom.astype(v.dtype)))
+        outs.append((p.astype(v.dtype) @ v[:, n, :]) / denom.astype(v.dtype))
     return jnp.stack(outs, axis=1)
 
 

@@ -1,6 +1,8 @@
-"""A real training process killed with SIGKILL mid-run (checkpoints are written every
-step, asynchronously, so a save is in flight): the restart resumes from the last complete
-checkpoint and ends with exactly the parameters of an uninterrupted run."""
+"""A real training process killed with SIGKILL mid-run, once at an arbitrary point and
+once exactly while a checkpoint is being written (frozen with SIGSTOP the moment orbax's
+temporary directory appears, checked to be still unfinished, then killed): each restart
+resumes from the last complete checkpoint and ends with exactly the parameters of an
+uninterrupted run."""
 
 import os
 import pathlib
@@ -50,36 +52,43 @@ def _env():
     return env
 
 
-def test_sigkill_then_resume_equals_uninterrupted(synthetic_root, tmp_path):
-    steps = 6
-    full, killed = tmp_path / "full", tmp_path / "killed"
-    subprocess.run(
-        _cmd(synthetic_root, full, steps),
-        cwd=REPO,
-        env=_env(),
-        check=True,
-        capture_output=True,
-        timeout=600,
-    )
+def _steps_done(workdir):
+    ckpt = workdir / "checkpoints"
+    return sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit()) if ckpt.exists() else []
 
-    proc = subprocess.Popen(
-        _cmd(synthetic_root, killed, steps),
-        cwd=REPO,
-        env=_env(),
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
-    deadline = time.time() + 600
-    while not (killed / "checkpoints" / "3").exists():
+
+def _in_flight(workdir):
+    """Orbax's temporary directories of checkpoints being written (renamed when complete)."""
+    ckpt = workdir / "checkpoints"
+    return [p for p in ckpt.iterdir() if "tmp" in p.name] if ckpt.exists() else []
+
+
+def _kill_at_step(proc, workdir, step, deadline):
+    while step not in _steps_done(workdir):
         assert proc.poll() is None, "training ended before it could be killed"
         assert time.time() < deadline
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=60)
-    assert proc.returncode == -signal.SIGKILL
-    done = sorted(int(p.name) for p in (killed / "checkpoints").iterdir() if p.name.isdigit())
-    assert done and max(done) < steps  # it really was interrupted
 
+
+def _kill_during_checkpoint_write(proc, workdir, deadline):
+    """SIGKILL while a checkpoint directory is still a temporary one, after at least one
+    checkpoint is complete (so that there is one to resume from); returns the names."""
+    while True:
+        assert proc.poll() is None, "training ended before a save could be caught in flight"
+        assert time.time() < deadline
+        if _in_flight(workdir) and _steps_done(workdir):
+            proc.send_signal(signal.SIGSTOP)  # freeze first, then look again
+            caught = [p.name for p in _in_flight(workdir)]
+            if caught:
+                proc.send_signal(signal.SIGKILL)
+                return caught
+            proc.send_signal(signal.SIGCONT)  # the save completed in between: next one
+        time.sleep(0.001)
+
+
+def _resume_and_compare(synthetic_root, full, killed, steps):
+    last_complete = max(_steps_done(killed))
     out = subprocess.run(
         _cmd(synthetic_root, killed, steps),
         cwd=REPO,
@@ -89,9 +98,52 @@ def test_sigkill_then_resume_equals_uninterrupted(synthetic_root, tmp_path):
         timeout=600,
     )
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "resumed from step" in out.stderr
+    assert f"resumed from step {last_complete}" in out.stderr, out.stderr[-3000:]
     a, _, sa = train.restore_state(full)
     b, _, sb = train.restore_state(killed)
     assert sa == sb == steps
     chex.assert_trees_all_equal(jax.device_get(a.params), jax.device_get(b.params))
     chex.assert_trees_all_equal(jax.device_get(a.batch_stats), jax.device_get(b.batch_stats))
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(synthetic_root, tmp_path_factory):
+    full = tmp_path_factory.mktemp("full")
+    subprocess.run(
+        _cmd(synthetic_root, full, STEPS),
+        cwd=REPO,
+        env=_env(),
+        check=True,
+        capture_output=True,
+        timeout=600,
+    )
+    return full
+
+
+STEPS = 6
+
+
+@pytest.mark.parametrize("when", ["after_step_3", "during_checkpoint_write"])
+def test_sigkill_then_resume_equals_uninterrupted(synthetic_root, uninterrupted, tmp_path, when):
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        _cmd(synthetic_root, killed, STEPS),
+        cwd=REPO,
+        env=_env(),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.time() + 600
+    try:
+        if when == "after_step_3":
+            _kill_at_step(proc, killed, 3, deadline)
+        else:
+            caught = _kill_during_checkpoint_write(proc, killed, deadline)
+            assert caught and _in_flight(killed), "the kill did not land inside a write"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert max(_steps_done(killed), default=0) < STEPS  # it really was interrupted
+    _resume_and_compare(synthetic_root, uninterrupted, killed, STEPS)
