@@ -120,6 +120,7 @@ def main() -> None:
         f"{'size':>8} | {'fwd ours':>9} {'fwd HF':>8} {'HF/ours':>7} | {'f+b ours':>9} "
         f"{'f+b HF':>8} {'HF/ours':>7} | {'GFLOP':>6} {'GFLOP/s':>8} {'of mm':>6}"
     )
+    speed = []
     for h, w in sizes:
         e = jax.random.normal(jax.random.key(1), (1, h, w, 128))
         compiled = fwd.lower(variables, e).compile()
@@ -153,6 +154,23 @@ def main() -> None:
             f"{h}x{w:<5} | {t_f * 1e3:7.0f}ms {hf_f * 1e3:6.0f}ms {hf_f / t_f:6.2f}x | "
             f"{t_fb * 1e3:7.0f}ms {hf_fb * 1e3:6.0f}ms {hf_fb / t_fb:6.2f}x | "
             f"{flops / 1e9:6.1f} {rate / 1e9:8.1f} {rate / peak:5.0%}"
+        )
+        speed.append((hf_f / t_f, rate / peak, hf_fb / t_fb))
+    if speed:
+        verdict = lambda ok: "met" if ok else "NOT met"
+        f_min = min(x[0] for x in speed)
+        r_min = min(x[1] for x in speed)
+        fb_min = min(x[2] for x in speed)
+        print(
+            f"target: forward >= 2x the peer at every size: {verdict(f_min >= 2)} "
+            f"(lowest {f_min:.2f}x)"
+        )
+        print(
+            f"target: forward >= 70% of the matmul rate: {verdict(r_min >= 0.7)} "
+            f"(lowest {r_min:.0%})"
+        )
+        print(
+            f"target: forward+backward >= the peer: {verdict(fb_min >= 1)} (lowest {fb_min:.2f}x)"
         )
 
     if args.no_memory:
@@ -212,6 +230,20 @@ def main() -> None:
         for remat in (False, True):
             r = results[(64, 384, dtype, remat)] / results[(64, 2048, dtype, remat)]
             print(f"STR 64x384 / full 64x2048 ({dtype}, remat={remat}): {r:.0%}")
+    worst = max(
+        results[(64, 384, d, r)] / results[(64, 2048, d, r)]
+        for d in ("float32", "bfloat16")
+        for r in (False, True)
+    )
+    full = results[(64, 2048, "bfloat16", True)]
+    print(
+        f"target: STR step memory <= 25% of full width: {'met' if worst <= 0.25 else 'NOT met'}"
+        f" (highest {worst:.0%})"
+    )
+    print(
+        f"target: bfloat16 + remat <= 2.5 GB per 64x2048 sample on {jax.default_backend()}: "
+        f"{'met' if full <= 2.5 else 'NOT met'} ({full:.2f} GB)"
+    )
 
 
 if __name__ == "__main__":

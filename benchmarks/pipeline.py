@@ -90,10 +90,18 @@ def main() -> None:
         finally:
             loader.close()
         row(f"train record {label} (grain, 1 worker process)", w, c, pw)
+        if width == 2048:
+            worker_rate = 1 / w
         d.augment = False
         tr = PL.TrainTransform(d, records, seed=0)
         w, c = _timed(lambda i, tr=tr: tr.example(i % len(records), 0), args.reps)
         row(f"train record {label} no aug (function)", w, c, pw)
+
+    verdict = "met" if worker_rate >= 40 else "NOT met"
+    print(
+        f"target: >= 40 training records/s per worker at 64x2048: {verdict} "
+        f"({worker_rate:.1f}/s through a grain worker process)"
+    )
 
     for width, views, num_sub in ((2048, 1, 1), (1920, 5, 1), (1920, 5, 3)):
         d = _config(args.root, width, views, num_sub)

@@ -77,6 +77,16 @@ def ablation(scans):
             rows[width, m] = 100 * float(metrics.miou_present(cm))
     lines = ["| post-processing (oracle) | 64×512 | 64×2048 |", "|---|---|---|"]
     lines += [f"| {m} | {rows[512, m]:.2f} | {rows[2048, m]:.2f} |" for m in METHODS]
+    ok = all(
+        rows[w, "knn"] > rows[w, "none"]
+        and rows[w, "rangepost"] > rows[w, "none"]
+        and rows[w, "rangepost+knn"] >= rows[w, "rangepost"]
+        for w in (512, 2048)
+    )
+    lines.append(
+        "\ntarget: kNN and RangePost each beat none, RangePost + kNN >= RangePost, at both "
+        f"sizes: {'met' if ok else 'NOT met'}"
+    )
     return "\n".join(lines)
 
 

@@ -53,6 +53,10 @@ def peer_rasterize(points, height, width, fov_up=3.0, fov_down=-25.0):
     return proj_idx, proj_range, proj_xyz, proj_remission, mask
 
 
+def _verdict(ok: bool) -> str:
+    return "met" if ok else "NOT met"
+
+
 def best_time(fn, repeats):
     fn()
     times = []
@@ -67,7 +71,9 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", default=str(REPO.parent / "shared" / "data" / "semantickitti"))
     parser.add_argument("--repeats", type=int, default=30)
-    parser.add_argument("--plot", default=str(REPO / "benchmarks" / "occupancy.png"))
+    parser.add_argument(
+        "--plot", default=str(REPO / "benchmarks" / "occupancy.png"), help="'' for no plot"
+    )
     parser.add_argument("--allocator", choices=("tuned", "default"), default="tuned")
     args = parser.parse_args(argv)
     tuned = args.allocator == "tuned" and allocator.tune_allocator()
@@ -94,6 +100,11 @@ def main(argv=None):
             assert (a == b).mean() > 0.999, "peer and ours disagree"
         results[width] = (ours, peer)
         print(f"| 64x{width} | {ours * 1e3:.2f} | {peer * 1e3:.2f} | {peer / ours:.1f}x |")
+    worst = min(peer / ours for ours, peer in results.values())
+    print(
+        f"\ntarget: >= 3x the peers' method at every size: {_verdict(worst >= 3)} "
+        f"(lowest {worst:.1f}x)"
+    )
 
     print("\nOccupancy trade-off (paper Fig. 2), mean over the scans:")
     print("| W | occupied pixels | points that keep their own pixel |")
@@ -105,6 +116,8 @@ def main(argv=None):
         occ.append(np.mean([p.mask.mean() for p in projs]))
         keep.append(np.mean([p.is_winner.mean() for p in projs]))
         print(f"| {width} | {occ[-1]:.1%} | {keep[-1]:.1%} |")
+    if not args.plot:
+        return results
     try:
         import matplotlib
 

@@ -1,0 +1,244 @@
+"""Run every benchmark script and regenerate BENCHMARKS.md.
+
+    python -m benchmarks                       # all of them (~30-40 min on 2 CPU cores)
+    python -m benchmarks --only projection,pipeline
+    python -m benchmarks --quick               # smaller settings, for a smoke run
+    python -m benchmarks --list
+
+Each script runs in its own process (so that one's allocator, thread or XLA settings do
+not leak into another) and prints its figures with the peer measured in the same run and
+the ratio, plus a `target:` line where its issue sets one. This file collects that
+output, verbatim, into one section per script, together with the machine, the command, the
+wall time and the load average, and the paper's figures where they apply. `--only`
+replaces just the named sections and keeps the others as they were (each section says
+when it ran).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime
+import os
+import pathlib
+import platform
+import re
+import shlex
+import subprocess
+import sys
+import time
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+OUT = REPO / "BENCHMARKS.md"
+
+
+@dataclasses.dataclass(frozen=True)
+class Bench:
+    name: str
+    title: str
+    args: tuple[str, ...]
+    quick_args: tuple[str, ...]
+    about: str
+    paper: str = ""
+
+
+BENCHES = (
+    Bench(
+        "projection",
+        "Rasterization and the occupancy trade-off (issue: foundation)",
+        ("--repeats", "20"),
+        ("--repeats", "3", "--plot", ""),
+        "Peers (RangeNet++/CENet/FIDNet) argsort by descending depth, then fancy-index assign; "
+        "ours is one scatter-min over packed (depth bits, index) keys. The script asserts both "
+        "pick the same winners. Target: ours >= 3x faster at 64x2048 and 64x512. The default "
+        "run uses the allocator setting of the data loader (`--allocator tuned`); the second "
+        "run shows glibc's default allocator.",
+        "Paper Fig. 2: occupancy falls and kept points rise with W (qualitative).",
+    ),
+    Bench(
+        "projection_default_malloc",
+        "Rasterization with glibc's default allocator (for comparison)",
+        ("--repeats", "20", "--allocator", "default", "--plot", ""),
+        ("--repeats", "3", "--allocator", "default", "--plot", ""),
+        "Same as above without `rangeformer_jax.data.allocator`: every multi-MB temporary is "
+        "a fresh mmap, so page faults add ~2 ms per scan to both methods.",
+    ),
+    Bench(
+        "pipeline",
+        "Input pipeline (issue: pipeline)",
+        ("--reps", "20"),
+        ("--reps", "3"),
+        "One process builds training records (read A and B, CommonAug both, rasterize both, "
+        "RangeAug, normalise) and evaluation records. Peer: one bare rasterization at the same "
+        "size. Target: >= 40 training records/s per worker at 64x2048.",
+    ),
+    Bench(
+        "postprocess",
+        "Post-processing, model-free (issue: inference)",
+        ("--repeats", "10"),
+        ("--repeats", "2"),
+        "An oracle model returns the rasterized ground truth of whatever it is fed, so the "
+        "mIoU table isolates what each post-processing recovers of the many-to-one loss (the "
+        "paper's post-processing ablation without a model). Then kNN time against the "
+        "RangeNet++ unfold-based kNN written in torch inside the script.",
+        "Paper (post-processing figure): RangePost > NLA > kNN > none, RangePost + kNN best.",
+    ),
+    Bench(
+        "model",
+        "Model speed and train-step memory (issue: model)",
+        (),
+        ("--quick",),
+        "Ours: encoder + semantic head of `base` on a 128-channel input, jitted; peer: Hugging "
+        "Face `SegformerForSemanticSegmentation` with the same configuration, torch CPU, same "
+        "threads. Targets: forward >= 2x the peer and >= 70% of the float32 matmul rate; "
+        "forward+backward >= the peer; STR step memory <= 25% of full width; bf16 + remat "
+        "<= 2.5 GB per 64x2048 sample. Memory comes from XLA's analysis of the compiled step "
+        "on the device present (on CPU, bf16 compute is upcast to f32, so its figures overstate "
+        "a GPU's).",
+        "Paper: 24.3M parameters.",
+    ),
+    Bench(
+        "inference",
+        "Inference latency (issue: inference)",
+        ("--variants", "tiny,base"),
+        ("--variants", "tiny", "--width", "512"),
+        "Per scan at 64x2048 with RangePost (3 sub-clouds) + kNN, split into rasterize / "
+        "forward / post-processing, random weights.",
+        "Paper: 37 ms per scan at 64x2048 (STR: 32 ms) on a GPU.",
+    ),
+    Bench(
+        "train_throughput",
+        "Train-step throughput (issue: training)",
+        (),
+        ("--variant", "tiny", "--steps", "2"),
+        "The real jitted train step (AdamW, all losses, main + aux heads) on the device "
+        "present: scans/s and the compiled step's memory per sample, full 64x2048 vs STR 64x384.",
+    ),
+)
+BY_NAME = {b.name: b for b in BENCHES}
+
+
+def machine() -> str:
+    cpu = platform.processor() or "unknown CPU"
+    try:
+        for line in pathlib.Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    mem = ""
+    try:
+        kb = int(re.search(r"MemTotal:\s+(\d+)", pathlib.Path("/proc/meminfo").read_text())[1])
+        mem = f", {kb / 2**20:.0f} GiB RAM"
+    except (OSError, TypeError):
+        pass
+    try:
+        import jax
+
+        d = jax.devices()
+        dev = f"jax {jax.__version__}, devices: {d[0].device_kind} x{len(d)}"
+    except Exception as e:  # noqa: BLE001 - report, do not fail the report
+        dev = f"jax unavailable ({e})"
+    return f"{cpu}, {os.cpu_count()} cores{mem}; Python {platform.python_version()}; {dev}"
+
+
+def _load() -> str:
+    try:
+        return " ".join(f"{x:.1f}" for x in os.getloadavg())
+    except OSError:
+        return "n/a"
+
+
+_NOISE = re.compile(r"^(W\d{4} |I\d{4} |WARNING:|.*Warning: |\s+warnings\.warn)")
+
+
+def run(bench: Bench, quick: bool, timeout: int) -> tuple[str, bool]:
+    """Run one script; (its BENCHMARKS.md section, whether it succeeded)."""
+    args = bench.quick_args if quick else bench.args
+    script = bench.name.removesuffix("_default_malloc")
+    cmd = [sys.executable, f"benchmarks/{script}.py", *args]
+    shown = shlex.join(["python", *cmd[1:]])
+    print(f"== {bench.name}: {shown}", flush=True)
+    load0, t0 = _load(), time.time()
+    try:
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+        out, err, status = proc.stdout, proc.stderr, proc.returncode
+    except subprocess.TimeoutExpired as e:
+        decode = lambda b: b.decode() if isinstance(b, bytes) else (b or "")
+        out, err, status = decode(e.stdout), decode(e.stderr), f"timeout after {timeout} s"
+    wall = time.time() - t0
+    ok = status == 0
+    lines = [ln for ln in out.splitlines() if not _NOISE.match(ln)]
+    print("\n".join(lines[-12:]), flush=True)
+    body = [
+        f"<!-- bench:{bench.name} -->",
+        f"## {bench.title}",
+        "",
+        bench.about,
+        "",
+        f"`{shown}`: {'ok' if ok else f'FAILED ({status})'}; ran "
+        f"{datetime.datetime.now():%Y-%m-%d %H:%M}, {wall:.0f} s, load average before "
+        f"{load0}, after {_load()}.",
+        "",
+    ]
+    if bench.paper:
+        body += [bench.paper, ""]
+    body += ["```text", *lines, "```"]
+    if not ok:
+        tail = [ln for ln in err.splitlines() if not _NOISE.match(ln)][-15:]
+        body += ["", "stderr (last lines):", "", "```text", *tail, "```"]
+    body += [f"<!-- /bench:{bench.name} -->", ""]
+    return "\n".join(body), ok
+
+
+HEADER = """# Benchmarks
+
+Regenerated by `python -m benchmarks` (benchmarks/run_all.py); do not edit by hand: each
+section is the verbatim output of one script, with the peer measured in the same run.
+Machine: {machine}.
+Absolute times depend on the machine's load (shown per section); ratios are measured in
+the same process and are the meaningful part. GPU figures appear here only when the
+scripts ran on a GPU.
+"""
+
+
+def _sections(text: str) -> dict[str, str]:
+    pat = re.compile(r"<!-- bench:(\w+) -->.*?<!-- /bench:\1 -->\n?", re.S)
+    return {m[1]: m[0].rstrip("\n") + "\n" for m in pat.finditer(text)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", default="", help="comma-separated names (see --list)")
+    ap.add_argument("--quick", action="store_true", help="smaller settings (smoke run)")
+    ap.add_argument("--list", action="store_true")
+    ap.add_argument("--out", default=str(OUT))
+    ap.add_argument("--timeout", type=int, default=3600, help="seconds per script")
+    args = ap.parse_args(argv)
+    if args.list:
+        for b in BENCHES:
+            print(f"{b.name:28s} {b.title}")
+        return 0
+    names = [n for n in args.only.split(",") if n] or [b.name for b in BENCHES]
+    unknown = [n for n in names if n not in BY_NAME]
+    if unknown:
+        ap.error(f"unknown benchmark(s) {unknown}; known: {list(BY_NAME)}")
+    out = pathlib.Path(args.out)
+    old = _sections(out.read_text()) if out.exists() else {}
+    new, failed = {}, []
+    for n in names:
+        new[n], ok = run(BY_NAME[n], args.quick, args.timeout)
+        if not ok:
+            failed.append(n)
+    merged = [new.get(b.name) or old.get(b.name) for b in BENCHES]
+    text = HEADER.format(machine=machine()) + "\n" + "\n".join(s for s in merged if s)
+    tmp = out.with_suffix(".md.tmp")
+    tmp.write_text(text)
+    tmp.replace(out)  # never leave a half-written report
+    print(f"wrote {out} ({len(new)} section(s) regenerated; failed: {failed or 'none'})")
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
