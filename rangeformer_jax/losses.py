@@ -258,7 +258,9 @@ def default_loss_config() -> ml_collections.ConfigDict:
 
     class_weights: a dataset name for ``labels.get_labels(name).class_weights()``,
     a length-C sequence of floats, or None (unweighted CE).
-    head_weights: main head then the four auxiliary heads.
+    head_weights: main head then the four auxiliary heads (a head of weight 0 is skipped).
+    aux_terms: the terms the auxiliary heads use (default all four; e.g. ("ce",) keeps
+    the Lovász sort, the costliest term on CPU, on the main head only).
     heatmap_sigma_m: σ of the centre Gaussian for ``panoptic_targets`` (PolarNet's
     5 BEV cells of ≈0.1 m radial size ≈ 0.5 m).
     """
@@ -269,6 +271,7 @@ def default_loss_config() -> ml_collections.ConfigDict:
             "lovasz_weight": 1.5,
             "boundary_weight": 1.0,
             "head_weights": (1.0, 1.0, 1.0, 1.0, 1.0),
+            "aux_terms": ("ce", "dice", "lovasz", "boundary"),
             "class_weights": "semantic_kitti",
             "ignore_id": IGNORE_ID,
             "dice_smooth": 1.0,
@@ -372,10 +375,19 @@ def segmentation_loss(
         "lovasz": cfg["lovasz_weight"],
         "boundary": cfg["boundary_weight"],
     }
+    aux_terms = tuple(cfg["aux_terms"])
+    unknown = sorted(set(aux_terms) - set(term_weights))
+    if unknown:
+        raise ValueError(
+            f"loss_config.aux_terms: unknown terms {unknown}; expected some of {list(term_weights)}"
+        )
+    aux_cfg = {**cfg, **{f"{k}_weight": 0.0 for k in term_weights if k not in aux_terms}}
     terms: dict[str, jax.Array] = {}
     total = jnp.zeros((), jnp.float32)
-    for name, logits, hw in zip(HEAD_NAMES, heads, head_weights, strict=False):
-        per = head_losses(logits, labels, cfg, class_weights)
+    for i, (name, logits, hw) in enumerate(zip(HEAD_NAMES, heads, head_weights, strict=False)):
+        if not hw:
+            continue
+        per = head_losses(logits, labels, aux_cfg if i else cfg, class_weights)
         head_total = sum((term_weights[k] * v for k, v in per.items()), jnp.zeros((), jnp.float32))
         terms.update({f"{name}/{k}": v for k, v in per.items()})
         terms[f"{name}/total"] = head_total

@@ -298,6 +298,22 @@ def test_segmentation_loss_combines_terms():
     )
 
 
+def test_aux_terms_and_zero_weight_heads():
+    logits, labels = _random_batch(seed=6, b=2, h=8, w=12, c=20)
+    outs = {"logits": logits, "aux_logits": (logits * 0.5, logits * 2.0, logits, -logits)}
+    full = jax.jit(lambda o: L.segmentation_loss(o, labels)[1])(outs)
+    cfg = {"aux_terms": ("ce",), "head_weights": (1.0, 1.0, 0.0, 1.0, 1.0)}
+    total, terms = jax.jit(lambda o: L.segmentation_loss(o, labels, cfg))(outs)
+    assert "aux2/ce" not in terms  # weight 0: not computed at all
+    assert set(k for k in terms if k.startswith("aux1/")) == {"aux1/ce", "aux1/total"}
+    np.testing.assert_allclose(terms["aux1/total"], full["aux1/ce"], rtol=1e-6)
+    np.testing.assert_allclose(terms["main/total"], full["main/total"], rtol=1e-6)
+    want = full["main/total"] + full["aux1/ce"] + full["aux3/ce"] + full["aux4/ce"]
+    np.testing.assert_allclose(total, want, rtol=1e-5)
+    with pytest.raises(ValueError, match="aux_terms"):
+        L.segmentation_loss(outs, labels, {"aux_terms": ("lovaz",)})
+
+
 def test_segmentation_loss_config_errors():
     logits, labels = _random_batch(c=5)
     with pytest.raises(ValueError, match="unknown keys"):

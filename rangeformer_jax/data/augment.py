@@ -115,9 +115,19 @@ def common_aug(
         out = np.take(points, keep, axis=0).astype(np.float32, copy=False)
         semantic = None if semantic is None else np.take(semantic, keep)
         instance = None if instance is None else np.take(instance, keep)
-    xy = out[:, :2] @ mat.astype(np.float32)
-    out[:, :2] = xy + shift[:2].astype(np.float32)
-    out[:, 2] += np.float32(shift[2])
+    # xy @ mat + shift, column by column: 1-D strided writes are several times faster
+    # than assigning an (N, 2) block into the (N, C) array.
+    m, sh = mat.astype(np.float32), shift.astype(np.float32)
+    x, y = out[:, 0].copy(), out[:, 1]
+    new_x = x * m[0, 0]
+    new_x += y * m[1, 0]
+    new_x += sh[0]
+    new_y = x * m[0, 1]
+    new_y += y * m[1, 1]
+    new_y += sh[1]
+    out[:, 0] = new_x
+    out[:, 1] = new_y
+    out[:, 2] += sh[2]
     return out, semantic, instance, keep
 
 

@@ -158,7 +158,9 @@ def normalize(image: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarra
     out = image.reshape(-1) * scale
     out += bias
     out = out.reshape(image.shape)
-    out[image[..., 5] <= 0] = 0.0
+    # Existence is exactly 0 or 1: multiplying by it zeroes the empty pixels (faster than
+    # a boolean scatter) and leaves the existence channel itself unchanged.
+    out *= image[..., 5:6]
     return out
 
 
