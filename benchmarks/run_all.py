@@ -9,9 +9,10 @@ Each script runs in its own process (so that one's allocator, thread or XLA sett
 not leak into another) and prints its figures with the peer measured in the same run and
 the ratio, plus a `target:` line where its issue sets one. This file collects that
 output, verbatim, into one section per script, together with the machine, the command, the
-wall time and the load average, and the paper's figures where they apply. `--only`
-replaces just the named sections and keeps the others as they were (each section says
-when it ran).
+wall time, the load average and a machine-speed reference, and the paper's figures where
+they apply. `--only` replaces just the named sections and keeps the others as they were
+(each section says when it ran). Text after the `<!-- manual ... -->` marker (training
+runs recorded by hand) is kept verbatim.
 """
 
 from __future__ import annotations
@@ -143,6 +144,23 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores{mem}; Python {platform.python_version()}; {dev}"
 
 
+def reference_ms() -> float:
+    """A fixed numpy workload (sort 4M float32 + 1024^3 matmul), best of 3, in ms: the
+    machine's speed when a section ran (shared hosts vary by 2x or more)."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    a = rng.random(4_000_000, dtype=np.float32)
+    m = rng.random((1024, 1024), dtype=np.float32)
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        np.sort(a)
+        m @ m
+        best = min(best, time.perf_counter() - t0)
+    return best * 1e3
+
+
 def _load() -> str:
     try:
         return " ".join(f"{x:.1f}" for x in os.getloadavg())
@@ -160,6 +178,7 @@ def run(bench: Bench, quick: bool, timeout: int) -> tuple[str, bool]:
     cmd = [sys.executable, f"benchmarks/{script}.py", *args]
     shown = shlex.join(["python", *cmd[1:]])
     print(f"== {bench.name}: {shown}", flush=True)
+    ref0 = reference_ms()
     load0, t0 = _load(), time.time()
     try:
         proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
@@ -179,7 +198,8 @@ def run(bench: Bench, quick: bool, timeout: int) -> tuple[str, bool]:
         "",
         f"`{shown}`: {'ok' if ok else f'FAILED ({status})'}; ran "
         f"{datetime.datetime.now():%Y-%m-%d %H:%M}, {wall:.0f} s, load average before "
-        f"{load0}, after {_load()}.",
+        f"{load0}, after {_load()}; machine reference {ref0:.0f} ms before, "
+        f"{reference_ms():.0f} ms after (numpy sort of 4M + 1024^3 matmul; lower is faster).",
         "",
     ]
     if bench.paper:
@@ -201,6 +221,15 @@ Absolute times depend on the machine's load (shown per section); ratios are meas
 the same process and are the meaningful part. GPU figures appear here only when the
 scripts ran on a GPU.
 """
+
+
+MANUAL = "<!-- manual: kept as is by run_all -->"
+
+
+def _manual(text: str) -> str:
+    """The hand-written tail of BENCHMARKS.md (runs that are not scripts), kept verbatim."""
+    i = text.find(MANUAL)
+    return text[i:] if i >= 0 else ""
 
 
 def _sections(text: str) -> dict[str, str]:
@@ -225,7 +254,8 @@ def main(argv=None) -> int:
     if unknown:
         ap.error(f"unknown benchmark(s) {unknown}; known: {list(BY_NAME)}")
     out = pathlib.Path(args.out)
-    old = _sections(out.read_text()) if out.exists() else {}
+    previous = out.read_text() if out.exists() else ""
+    old = _sections(previous)
     new, failed = {}, []
     for n in names:
         new[n], ok = run(BY_NAME[n], args.quick, args.timeout)
@@ -233,6 +263,8 @@ def main(argv=None) -> int:
             failed.append(n)
     merged = [new.get(b.name) or old.get(b.name) for b in BENCHES]
     text = HEADER.format(machine=machine()) + "\n" + "\n".join(s for s in merged if s)
+    if _manual(previous):
+        text += "\n" + _manual(previous)
     tmp = out.with_suffix(".md.tmp")
     tmp.write_text(text)
     tmp.replace(out)  # never leave a half-written report

@@ -28,6 +28,8 @@ def get_config(variant: str = "tiny"):
     # to every step for little gain in a 150-step run.
     c.loss.dice_weight = 0.0
     c.loss.boundary_weight = 0.0
+    # The Lovász sort is the costliest term on a CPU: main head only, aux heads use CE.
+    c.loss.aux_terms = ("ce",)
     c.optim.batch_size = 4
     c.optim.learning_rate = 2e-3
     c.train.num_steps = 150

@@ -22,7 +22,8 @@ def test_every_benchmark_script_is_registered():
 def test_only_regenerates_the_named_section(tmp_path):
     out = tmp_path / "BENCHMARKS.md"
     kept = "<!-- bench:pipeline -->\n## old pipeline section\nfigures\n<!-- /bench:pipeline -->\n"
-    out.write_text("# Benchmarks\nold header\n\n" + kept)
+    manual = run_all.MANUAL + "\n## Demo run\nhand-written\n"
+    out.write_text("# Benchmarks\nold header\n\n" + kept + "\n" + manual)
     rc = run_all.main(["--only", "projection", "--quick", "--out", str(out)])
     text = out.read_text()
     assert rc == 0
@@ -37,5 +38,6 @@ def test_only_regenerates_the_named_section(tmp_path):
     )
     assert text.index("bench:projection") < text.index("bench:pipeline")  # registry order
     assert "old header" not in text and "Machine:" in text
+    assert text.endswith(manual) and "machine reference" in proj
     with pytest.raises(SystemExit):
         run_all.main(["--only", "nonexistent", "--out", str(out)])
