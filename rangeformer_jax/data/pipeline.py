@@ -313,7 +313,8 @@ def _epoch_permutation(seed: int, epoch: int, n: int) -> np.ndarray:
 
 
 class TrainTransform:
-    """(global stream position k, scan index) -> one training example (numpy dict)."""
+    """Global stream position k -> one training example (numpy dict); the scan and epoch
+    come from `scan_at(k)`, the grain element (the repeated range index) is ignored."""
 
     def __init__(self, data, records: Sequence, seed: int):
         self.opts = _TrainOptions.from_config(data, seed)

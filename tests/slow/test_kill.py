@@ -18,6 +18,7 @@ import pytest
 from rangeformer_jax import train
 
 pytestmark = pytest.mark.slow
+STEPS = 6
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
@@ -118,9 +119,6 @@ def uninterrupted(synthetic_root, tmp_path_factory):
         timeout=600,
     )
     return full
-
-
-STEPS = 6
 
 
 @pytest.mark.parametrize("when", ["after_step_3", "during_checkpoint_write"])
