@@ -80,6 +80,20 @@ def test_upsample_bilinear_matches_image_resize(size):
     np.testing.assert_allclose(L.upsample_bilinear(x, size), want, atol=1e-5)
 
 
+@pytest.mark.parametrize(
+    "shape, size", [((2, 4, 8, 3), (16, 64)), ((1, 1, 2, 2), (3, 10)), ((1, 2, 1, 2), (8, 5))]
+)
+def test_upsample_bilinear_gradient_is_the_adjoint(shape, size):
+    """The hand-written backward equals autodiff of jax.image.resize (factors 1-8, n = 1, 2)."""
+    x = _rand(4, shape)
+    g = _rand(5, (shape[0], *size, shape[3]))
+    ours = jax.grad(lambda x: jnp.sum(L.upsample_bilinear(x, size) * g))(x)
+    want = jax.grad(
+        lambda x: jnp.sum(jax.image.resize(x, (shape[0], *size, shape[3]), "bilinear") * g)
+    )(x)
+    np.testing.assert_allclose(ours, want, atol=1e-5)
+
+
 def test_upsample_bilinear_half_pixel_values():
     """Independent check of the align_corners=False convention on a 1-D ramp, factor 4."""
     x = jnp.array([0.0, 4.0])[None, None, :, None]

@@ -18,6 +18,8 @@ from the same parameters; the tests check that.
 
 from __future__ import annotations
 
+import functools
+
 from collections.abc import Sequence
 from typing import Any
 
@@ -163,8 +165,20 @@ def reference_patchify_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | N
     return out if bias is None else out + bias.astype(x.dtype)
 
 
+def _phase_offsets(factor: int) -> list[float]:
+    # Offset of output phase p from its source pixel, in (-0.5, 0.5) (half-pixel centres).
+    return [(p + 0.5) / factor - 0.5 for p in range(factor)]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 2))
 def _upsample_axis(x: jax.Array, factor: int, axis: int) -> jax.Array:
-    """Bilinear (half-pixel centres, edge clamp) upsampling of one axis by an integer factor."""
+    """Bilinear (half-pixel centres, edge clamp) upsampling of one axis by an integer factor.
+
+    Output sample p of source pixel i mixes x[i] with x[i-1] (d < 0) or x[i+1] (d >= 0),
+    indices clamped at the edges. The backward pass is the explicit adjoint
+    (`_upsample_axis_bwd`): autodiff of the edge padding and the shifted slices costs
+    several full-resolution scatter-adds, the largest part of the decoder's backward.
+    """
     if factor == 1:
         return x
     n = x.shape[axis]
@@ -177,8 +191,7 @@ def _upsample_axis(x: jax.Array, factor: int, axis: int) -> jax.Array:
 
     prev, cur, nxt = sl(0), sl(1), sl(2)
     phases = []
-    for p in range(factor):
-        d = (p + 0.5) / factor - 0.5  # offset of the sample from its source pixel, in (-0.5, 0.5)
+    for d in _phase_offsets(factor):
         if d >= 0:
             phases.append(cur * (1.0 - d) + nxt * d)
         else:
@@ -187,6 +200,49 @@ def _upsample_axis(x: jax.Array, factor: int, axis: int) -> jax.Array:
     shape = list(x.shape)
     shape[axis] = n * factor
     return out.reshape(shape)
+
+
+def _upsample_axis_fwd(x, factor, axis):
+    return _upsample_axis(x, factor, axis), None
+
+
+def _upsample_axis_bwd(factor, axis, _, g):
+    if factor == 1:
+        return (g,)
+    n = g.shape[axis] // factor
+    gr = g.reshape(g.shape[:axis] + (n, factor) + g.shape[axis + 1 :])
+    phase = lambda p: jax.lax.index_in_dim(gr, p, axis + 1, keepdims=False)
+    # Per source pixel i: the weight its output phases put on x[i] (to_cur), on x[i-1]
+    # (to_prev) and on x[i+1] (to_next).
+    to_cur = to_prev = to_next = None
+    add = lambda acc, t: t if acc is None else acc + t
+    for p, d in enumerate(_phase_offsets(factor)):
+        gp = phase(p)
+        if d >= 0:
+            to_cur = add(to_cur, gp * (1.0 - d))
+            if d > 0:
+                to_next = add(to_next, gp * d)
+        else:
+            to_prev = add(to_prev, gp * (-d))
+            to_cur = add(to_cur, gp * (1.0 + d))
+    dx = to_cur
+    sl = lambda a, start, stop: jax.lax.slice_in_dim(a, start, stop, axis=axis)
+    zero = jnp.zeros_like(sl(dx, 0, 1))
+    if n == 1:  # every neighbour clamps onto the single pixel
+        for t in (to_prev, to_next):
+            if t is not None:
+                dx = dx + t
+        return (dx,)
+    if to_prev is not None:  # x[i-1] for i >= 1; pixel 0's left neighbour clamps to 0
+        head = sl(to_prev, 0, 1) + sl(to_prev, 1, 2)
+        dx = dx + jnp.concatenate([head, sl(to_prev, 2, n), zero], axis=axis)
+    if to_next is not None:  # x[i+1] for i <= n-2; the last pixel's right one clamps to n-1
+        tail = sl(to_next, n - 2, n - 1) + sl(to_next, n - 1, n)
+        dx = dx + jnp.concatenate([zero, sl(to_next, 0, n - 2), tail], axis=axis)
+    return (dx,)
+
+
+_upsample_axis.defvjp(_upsample_axis_fwd, _upsample_axis_bwd)
 
 
 def upsample_bilinear(x: jax.Array, size: tuple[int, int]) -> jax.Array:
