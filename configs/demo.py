@@ -10,6 +10,11 @@ train, 01 to validate; rangeformer_jax/data/synthetic.py), then trains the tiny 
 from configs import default
 
 
+# Train ids 0..19 (0 = ignore); see the comment in get_config.
+SYNTHETIC_CLASS_WEIGHTS = (0.0, 0.8, 1.41, 1.14, 0.52, 0.83, 2.5, 2.25, 1.97, 0.16, 0.41,
+                           0.29, 0.72, 0.36, 0.67, 0.36, 1.04, 0.46, 0.79, 2.33)  # fmt: skip
+
+
 def get_config(variant: str = "tiny"):
     c = default.get_config()
     c.data.dataset = "synthetic"
@@ -30,6 +35,13 @@ def get_config(variant: str = "tiny"):
     c.loss.boundary_weight = 0.0
     # The Lovász sort is the costliest term on a CPU: main head only, aux heads use CE.
     c.loss.aux_terms = ("ce",)
+    # Every synthetic scan holds all 19 classes, so SemanticKITTI's inverse frequencies
+    # (bicycle 170x road) only teach the model to over-predict the small classes (cars
+    # came out as bicycles: 25% val mIoU; unweighted CE: 42%, persons never predicted).
+    # Instead: 1/sqrt(pixel frequency) of the synthetic training images at 32x256
+    # (measured over 8 training records), normalised to mean 1; ignore weighs 0.
+    c.loss.class_weights = None  # the string default cannot take a tuple directly
+    c.loss.class_weights = SYNTHETIC_CLASS_WEIGHTS
     c.optim.batch_size = 4
     c.optim.learning_rate = 2e-3
     c.train.num_steps = 150

@@ -320,33 +320,12 @@ class Predictor:
 
     def postprocess_views(self, pred_views: np.ndarray, record: dict, opts: Options) -> np.ndarray:
         """(num_points,) labels: each point's pixel prediction, refined by kNN / NLA
-        inside its own view (a loop over the V views, vectorised over the points)."""
-        own = pipeline.points_from_views(pred_views, record, fill=0).astype(np.int32)
-        if opts.postprocess == "none":
-            return own
-        n = int(record["num_points"])
-        view = record["point_view"][:n]
-        proj_idx = record["proj_idx"]
-        winner = np.zeros(n, bool)
-        winner[proj_idx[proj_idx >= 0]] = True
-        out = own.copy()
-        for k in range(pred_views.shape[0]):
-            sel = np.flatnonzero(view == k)
-            if sel.size == 0:
-                continue
-            args = (
-                record["range"][k], pred_views[k], record["point_range"][sel],
-                record["point_v"][sel], record["point_u"][sel],
-            )  # fmt: skip
-            if opts.postprocess == "knn":
-                out[sel] = pp.knn(
-                    *args, k=opts.knn_k, window=opts.knn_window, sigma=opts.knn_sigma,
-                    cutoff=opts.knn_cutoff, num_classes=self.num_classes,
-                    is_winner=winner[sel],
-                )  # fmt: skip
-            else:
-                out[sel] = pp.nla(*args, window=opts.nla_window, is_winner=winner[sel])
-        return out
+        inside its own view (`postprocess.views_to_points`)."""
+        return pp.views_to_points(
+            pred_views, record, opts.postprocess, self.num_classes,
+            knn_k=opts.knn_k, knn_window=opts.knn_window, knn_sigma=opts.knn_sigma,
+            knn_cutoff=opts.knn_cutoff, nla_window=opts.nla_window,
+        )  # fmt: skip
 
     def _logits_to_views(self, logits: np.ndarray) -> np.ndarray:
         logits = np.asarray(logits, np.float32).copy()

@@ -54,6 +54,7 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from rangeformer_jax.data import labels as labels_lib
+from rangeformer_jax.data import pipeline
 from rangeformer_jax.data import projection as P
 
 IGNORE_ID = labels_lib.IGNORE_ID
@@ -460,6 +461,54 @@ def group_instances(
     counts = np.bincount(nearest * c + sem[idx], minlength=k * c).reshape(k, c)
     semantic[idx] = counts.argmax(axis=1)[nearest]
     return instance, semantic
+
+
+def views_to_points(
+    pred_views: np.ndarray,
+    record: Mapping,
+    method: str,
+    num_classes: int,
+    *,
+    knn_k: int = 5,
+    knn_window: int = 5,
+    knn_sigma: float = 1.0,
+    knn_cutoff: float | None = 1.0,
+    nla_window: int = 5,
+) -> np.ndarray:
+    """(num_points,) labels of an evaluation record's points from its views' predictions.
+
+    pred_views: [V, H, W'] int class per pixel of the record's stacked views
+    (`pipeline.eval_record`). Each point takes its own pixel's prediction
+    (`method="none"`), refined by kNN or NLA inside its own view ("knn" / "nla"; a loop
+    over the V views, vectorised over the points). Unplaced points get 0.
+    """
+    own = pipeline.points_from_views(pred_views, record, fill=0).astype(np.int32)
+    if method == "none":
+        return own
+    if method not in ("knn", "nla"):
+        raise ValueError(f"post-processing {method!r}: choose none | knn | nla")
+    n = int(record["num_points"])
+    view = np.asarray(record["point_view"])[:n]
+    proj_idx = np.asarray(record["proj_idx"])
+    winner = np.zeros(n, bool)
+    winner[proj_idx[proj_idx >= 0]] = True
+    out = own.copy()
+    for k in range(pred_views.shape[0]):
+        sel = np.flatnonzero(view == k)
+        if sel.size == 0:
+            continue
+        args = (
+            record["range"][k], pred_views[k], record["point_range"][sel],
+            record["point_v"][sel], record["point_u"][sel],
+        )  # fmt: skip
+        if method == "knn":
+            out[sel] = knn(
+                *args, k=knn_k, window=knn_window, sigma=knn_sigma, cutoff=knn_cutoff,
+                num_classes=num_classes, is_winner=winner[sel],
+            )  # fmt: skip
+        else:
+            out[sel] = nla(*args, window=nla_window, is_winner=winner[sel])
+    return out
 
 
 def _record_array(record: Mapping, key: str) -> np.ndarray:

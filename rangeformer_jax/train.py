@@ -337,11 +337,26 @@ def evaluate(
     state: TrainState, config, forward, split: str = "val", max_scans: int | None = None
 ) -> dict[str, Any]:
     """Pixel- and point-level confusion matrices and IoUs over a split (all views and
-    sub-clouds of every scan stacked along the batch axis), plus PQ for panoptic configs."""
+    sub-clouds of every scan stacked along the batch axis), plus PQ for panoptic configs.
+
+    Point labels come from the configured post-processing (`eval.postprocess`, kNN by
+    default, with the `inference` group's kNN / NLA settings), as in eval mode;
+    `point_miou_raw` is the same without it (each point takes its own pixel's label).
+    The ignore class is never predicted."""
+    from rangeformer_jax import postprocess
+
+    method = str(config.eval.get("postprocess", "none"))
+    inf = config.get("inference") or {}
+    pp_kw = {
+        k: inf[k]
+        for k in ("knn_k", "knn_window", "knn_sigma", "knn_cutoff", "nla_window")
+        if k in inf
+    }
     label_set = labels_lib.get_labels(config.data.dataset)
     c = label_set.num_classes
     cm_pix = np.zeros((c, c), np.int64)
     cm_pts = np.zeros((c, c), np.int64)
+    cm_raw = np.zeros((c, c), np.int64)
     panoptic = bool(config.model.panoptic)
     pq = metrics.PanopticEvaluator.from_labels(label_set) if panoptic else None
     n_scans = 0
@@ -349,16 +364,17 @@ def evaluate(
         if max_scans is not None and 0 <= max_scans <= n_scans:
             break
         out = forward(state.params, state.batch_stats, record["range_image"])
-        pred_views = np.asarray(jnp.argmax(out["logits"], axis=-1))
+        logits = out["logits"].at[..., labels_lib.IGNORE_ID].set(-jnp.inf)
+        pred_views = np.asarray(jnp.argmax(logits, axis=-1))
         mask = record["label"] > 0
         cm_pix += np.asarray(metrics.confusion_matrix(pred_views[mask], record["label"][mask], c))
         n = int(record["num_points"])
-        pred_pts = pipeline.points_from_views(pred_views, record)[:n]
         gt_pts = record["point_label"][:n]
+        raw_pts = pipeline.points_from_views(pred_views, record)[:n]
+        cm_raw += np.asarray(metrics.confusion_matrix(raw_pts, gt_pts, c))
+        pred_pts = postprocess.views_to_points(pred_views, record, method, c, **pp_kw)[:n]
         cm_pts += np.asarray(metrics.confusion_matrix(pred_pts, gt_pts, c))
         if panoptic:
-            from rangeformer_jax import postprocess
-
             inst = postprocess.panoptic_from_views(out, pred_views, record, label_set)
             pq.add(pred_pts, inst[:n], gt_pts, record["point_instance"][:n])
         n_scans += 1
@@ -367,6 +383,8 @@ def evaluate(
         "pixel_miou": float(metrics.miou(cm_pix)),
         "point_miou": float(metrics.miou(cm_pts)),
         "point_miou_present": float(metrics.miou_present(cm_pts)),
+        "point_miou_raw": float(metrics.miou(cm_raw)),
+        "postprocess": method,
         "point_iou": np.asarray(metrics.iou_from_confusion(cm_pts)).tolist(),
         "point_confusion": cm_pts,
     }
@@ -483,7 +501,9 @@ class MetricsLog:
     def write(self, step: int, split: str, values: Mapping[str, Any]):
         if jax.process_index() != 0:
             return
-        scalars = {k: float(v) for k, v in values.items() if np.ndim(v) == 0}
+        scalars = {
+            k: float(v) for k, v in values.items() if np.ndim(v) == 0 and not isinstance(v, str)
+        }
         with open(self.path, "a") as f:
             f.write(json.dumps({"step": int(step), "split": split, **scalars}) + "\n")
         if self.writer is not None:

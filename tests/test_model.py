@@ -37,8 +37,13 @@ def test_depthwise_conv_equals_lax_conv(k):
 
 
 @pytest.mark.parametrize("k", [3, 5])
-def test_depthwise_conv_gradients_equal_lax_conv(k):
-    # depthwise_conv has a hand-written backward pass: check it against autodiff of lax.conv.
+@pytest.mark.parametrize("path", ["rows", "rows_of_one", "whole"])
+def test_depthwise_conv_gradients_equal_lax_conv(k, path, monkeypatch):
+    # depthwise_conv has a hand-written backward pass: check it against autodiff of lax.conv,
+    # for each way of computing the kernel gradient (row chunks on CPU, whole-array else).
+    if path == "rows_of_one":
+        monkeypatch.setattr(L, "CPU_DKERNEL_CHUNK", 9 * 12)  # one row of w*c per chunk
+    monkeypatch.setattr(L, "_dkernel_by_rows", lambda: path != "whole")
     x = _rand(3, (2, 7, 9, 12))
     kernel, bias, dy = _rand(4, (k, k, 1, 12)), _rand(5, (12,)), _rand(6, (2, 7, 9, 12))
     loss = lambda f: lambda *a: jnp.sum(f(*a) * dy)

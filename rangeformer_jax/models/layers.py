@@ -90,9 +90,11 @@ def _dwconv_bwd(res, dy):
     pad = ((0, 0), (p, p), (p, p), (0, 0))
     # dx is the correlation of dy with the flipped kernel.
     dx = _shifted_sum(jnp.pad(dy, pad), kernel, h, w, flip=True).astype(x.dtype)
+    xp = jnp.pad(x, pad)
+    if _dkernel_by_rows():
+        return dx, _dwconv_dkernel_rows(xp, dy, k).astype(kernel.dtype)
     # dkernel[i, j] = sum over (b, h, w) of xp[:, i:i+h, j:j+w] * dy: one fused reduction
     # each, accumulated in float32.
-    xp = jnp.pad(x, pad)
     dk = jnp.stack(
         [
             jnp.stack(
@@ -105,6 +107,41 @@ def _dwconv_bwd(res, dy):
         ]
     )
     return dx, dk.astype(kernel.dtype)
+
+
+# Elements of dy per row chunk in `_dwconv_dkernel_rows` (1 MB of float32: cache-sized).
+CPU_DKERNEL_CHUNK = 2**18
+
+
+def _dkernel_by_rows() -> bool:
+    # Only the CPU backend gains; on a GPU the scan would serialise small kernels.
+    return jax.default_backend() == "cpu"
+
+
+def _dwconv_dkernel_rows(xp: jax.Array, dy: jax.Array, k: int) -> jax.Array:
+    """The kernel gradient [k, k, C] (float32) accumulated over chunks of rows under a scan.
+
+    XLA's CPU backend copies each shifted window out before its column reduction, so the
+    k*k whole-array reductions cost 2-3x more than reducing cache-sized row chunks.
+    """
+    b, h, w, c = dy.shape
+    rows = _chunk_size(h, max(1, CPU_DKERNEL_CHUNK // (w * c)))
+    per_image = h // rows
+
+    def body(acc, index):
+        i0 = (index // per_image, (index % per_image) * rows, 0, 0)
+        xs = jax.lax.dynamic_slice(xp, i0, (1, rows + k - 1, w + k - 1, c))
+        ds = jax.lax.dynamic_slice(dy, i0, (1, rows, w, c))
+        terms = [
+            jnp.sum(xs[:, i : i + rows, j : j + w] * ds, (0, 1, 2), dtype=jnp.float32)
+            for i in range(k)
+            for j in range(k)
+        ]
+        return acc + jnp.stack(terms), None
+
+    init = jnp.zeros((k * k, c), jnp.float32)
+    acc, _ = jax.lax.scan(body, init, jnp.arange(b * per_image))
+    return acc.reshape(k, k, c)
 
 
 _dwconv.defvjp(_dwconv_fwd, _dwconv_bwd)
