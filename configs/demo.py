@@ -9,7 +9,6 @@ train, 01 to validate; rangeformer_jax/data/synthetic.py), then trains the tiny 
 
 from configs import default
 
-
 # Train ids 0..19 (0 = ignore); see the comment in get_config.
 SYNTHETIC_CLASS_WEIGHTS = (0.0, 0.8, 1.41, 1.14, 0.52, 0.83, 2.5, 2.25, 1.97, 0.16, 0.41,
                            0.29, 0.72, 0.36, 0.67, 0.36, 1.04, 0.46, 0.79, 2.33)  # fmt: skip

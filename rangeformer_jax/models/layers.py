@@ -19,7 +19,6 @@ from the same parameters; the tests check that.
 from __future__ import annotations
 
 import functools
-
 from collections.abc import Sequence
 from typing import Any
 
