@@ -29,7 +29,7 @@ def get_config(variant: str = "tiny"):
     c.model.variant = variant
     c.model.num_classes = 20
     # CE + Lovász only: on a CPU the boundary loss's max-pool gradients and dice add ~40%
-    # to every step for little gain in a 150-step run.
+    # to every step for little gain in a 240-step run.
     c.loss.dice_weight = 0.0
     c.loss.boundary_weight = 0.0
     # The Lovász sort is the costliest term on a CPU: main head only, aux heads use CE.
@@ -43,7 +43,7 @@ def get_config(variant: str = "tiny"):
     c.loss.class_weights = SYNTHETIC_CLASS_WEIGHTS
     c.optim.batch_size = 4
     c.optim.learning_rate = 2e-3
-    c.train.num_steps = 150
+    c.train.num_steps = 240
     c.train.log_every = 10
     c.eval.every_steps = 0
     c.ckpt.every_steps = 50
