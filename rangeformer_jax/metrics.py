@@ -363,13 +363,24 @@ def format_table(
 
 
 def iou_table(cm, labels: labels_lib.LabelSet, present_only: bool = False) -> str:
-    """Per-class IoU table with the mIoU row (API definitions) from a confusion matrix."""
+    """Per-class IoU table with the mIoU row (API definitions) from a confusion matrix.
+
+    A class absent from the ground truth shows "-" (its IoU is 0 when predicted, 0/0
+    otherwise; the API's mIoU counts it as 0). When some classes are absent, a second
+    summary row gives the mean over the present ones, so a small split's table is not
+    read as a model that fails on classes it never saw.
+    """
     cm = np.asarray(cm)
-    iou = np.asarray(iou_from_confusion(cm))
-    rows = (
-        np.flatnonzero(np.asarray(present_classes(cm)))
-        if present_only
-        else [i for i in range(cm.shape[0]) if i != IGNORE_ID]
-    )
-    m = float(miou_present(cm)) if present_only else float(miou(cm))
-    return format_table({"IoU": iou}, labels, class_ids=rows, summary={"mIoU": {"IoU": m}})
+    iou = np.asarray(iou_from_confusion(cm), np.float64)
+    pres = np.asarray(present_classes(cm))
+    keep = [i for i in range(cm.shape[0]) if i != IGNORE_ID]
+    rows = np.flatnonzero(pres) if present_only else keep
+    shown = np.where(pres, iou, np.nan)
+    if present_only:
+        summary = {"mIoU": {"IoU": float(miou_present(cm))}}
+    else:
+        summary = {"mIoU": {"IoU": float(miou(cm))}}
+        num_present = int(pres[keep].sum())
+        if num_present < len(keep):
+            summary[f"mIoU ({num_present} present)"] = {"IoU": float(miou_present(cm))}
+    return format_table({"IoU": shown}, labels, class_ids=rows, summary=summary)

@@ -339,6 +339,16 @@ def test_format_table_names_and_values(real_scans):
     full = M.iou_table(np.eye(C, dtype=np.int64) * 5, KITTI)
     assert "traffic-sign" in full and "unlabeled" not in full
     assert full.splitlines()[-1].split() == ["mIoU", "100.0"]
+    # Classes absent from the ground truth: "-" in the table, a present-only mean beside
+    # the API mean (absent count 0): car 1, road 1/2 (half predicted as car), 17 absent.
+    cm = np.zeros((C, C), np.int64)
+    cm[1, 1] = 4
+    cm[9, 9] = cm[9, 1] = 2
+    lines = M.iou_table(cm, KITTI).splitlines()
+    rows = {line.rsplit(None, 1)[0]: line.rsplit(None, 1)[1] for line in lines[2:] if line[0] != "-"}
+    assert rows["car"] == "66.7" and rows["road"] == "50.0" and rows["bicycle"] == "-"
+    assert rows["mIoU"] == f"{100 * (2 / 3 + 0.5) / 19:.1f}"
+    assert rows["mIoU (2 present)"] == f"{100 * (2 / 3 + 0.5) / 2:.1f}"
     t = M.format_table({"x": np.asarray([0.0, 0.123, np.nan])}, ["a", "b", "c"], percent=False)
     assert t.splitlines()[2].split() == ["b", "0.1230"]
     assert t.splitlines()[3].split() == ["c", "-"]
