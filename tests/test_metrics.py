@@ -345,7 +345,8 @@ def test_format_table_names_and_values(real_scans):
     cm[1, 1] = 4
     cm[9, 9] = cm[9, 1] = 2
     lines = M.iou_table(cm, KITTI).splitlines()
-    rows = {line.rsplit(None, 1)[0]: line.rsplit(None, 1)[1] for line in lines[2:] if line[0] != "-"}
+    cells = [line.rsplit(None, 1) for line in lines[2:] if line[0] != "-"]
+    rows = dict(cells)
     assert rows["car"] == "66.7" and rows["road"] == "50.0" and rows["bicycle"] == "-"
     assert rows["mIoU"] == f"{100 * (2 / 3 + 0.5) / 19:.1f}"
     assert rows["mIoU (2 present)"] == f"{100 * (2 / 3 + 0.5) / 2:.1f}"
