@@ -443,8 +443,8 @@ def attention(
     ``implementation``: None picks ``"heads"`` on CPU and ``jax.nn.dot_product_attention``'s
     default (XLA, or cuDNN's fused kernel where it applies) elsewhere; "xla" / "cudnn" are
     passed to ``dot_product_attention``; "heads" is :func:`_attend_heads` over query
-    chunks. ``query_chunk``: process at most that many queries at a time under
-    ``lax.map`` + ``jax.checkpoint``, so the [N, T, S] logits never exist whole (2 GB per
+    chunks (at most :data:`CPU_QUERY_CHUNK` queries each). ``query_chunk``: process at
+    most that many queries at a time under ``lax.map`` + ``jax.checkpoint``, so the [N, T, S] logits never exist whole (2 GB per
     stage-1 block at 64x2048 in float32) and the backward recomputes them chunk by chunk.
     """
     if implementation is None:
@@ -452,7 +452,9 @@ def attention(
     b, t = q.shape[0], q.shape[1]
     if implementation == "heads":
         attend = lambda q_: jax.vmap(_attend_heads)(q_, k, v)
-        query_chunk = query_chunk or CPU_QUERY_CHUNK
+        # Larger chunks only cost memory here: remat's 16384 raised the compiled 64x2048
+        # train step's temp memory on CPU from 16.1 to 20.3 GB.
+        query_chunk = min(query_chunk or CPU_QUERY_CHUNK, CPU_QUERY_CHUNK)
     elif implementation in (None, "xla", "cudnn"):
         attend = lambda q_: jax.nn.dot_product_attention(q_, k, v, implementation=implementation)
     else:
