@@ -444,8 +444,9 @@ def attention(
     default (XLA, or cuDNN's fused kernel where it applies) elsewhere; "xla" / "cudnn" are
     passed to ``dot_product_attention``; "heads" is :func:`_attend_heads` over query
     chunks (at most :data:`CPU_QUERY_CHUNK` queries each). ``query_chunk``: process at
-    most that many queries at a time under ``lax.map`` + ``jax.checkpoint``, so the [N, T, S] logits never exist whole (2 GB per
-    stage-1 block at 64x2048 in float32) and the backward recomputes them chunk by chunk.
+    most that many queries at a time under ``lax.map`` + ``jax.checkpoint``, so the
+    [N, T, S] logits never exist whole (2 GB per stage-1 block at 64x2048 in float32) and
+    the backward recomputes them chunk by chunk.
     """
     if implementation is None:
         implementation = "heads" if jax.default_backend() == "cpu" else None
