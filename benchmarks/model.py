@@ -5,8 +5,9 @@ Measured in one run:
     encoder + semantic head on a 128-channel embedding (``RangeFormer.forward_features``) and for
     ``transformers.SegformerForSemanticSegmentation`` built with the same configuration
     (num_channels=128, patch 3, strides [1,2,2,2], depths/heads/R of ``base``), ratio printed;
-  * FLOPs from XLA's cost analysis of our forward, achieved FLOP/s, and that as a fraction of
-    a large float32 matmul's FLOP/s measured in the same run;
+  * FLOPs from XLA's cost analysis of our forward (counted with unchunked attention, see
+    ``_forward_flops``), achieved FLOP/s, and that as a fraction of a large float32 matmul's
+    FLOP/s measured in the same run;
   * train-step memory from the compiled step's ``memory_analysis()`` (temp = activations and
     workspace; batch 1, so this is the per-sample figure plus a small fixed workspace) for
     64x2048 vs 64x384, remat on/off, float32/bfloat16.
@@ -33,6 +34,13 @@ def _timeit(fn, reps: int) -> float:
         fn()
         ts.append(time.perf_counter() - t)
     return float(np.median(ts))
+
+
+def _forward_flops(fn, *args) -> float:
+    """FLOPs of ``fn(*args)`` from XLA's cost analysis of the lowered (unoptimised) module."""
+    ca = fn.lower(*args).cost_analysis()
+    ca = ca[0] if isinstance(ca, list | tuple) else ca
+    return float(ca.get("flops", float("nan")))
 
 
 def main() -> None:
@@ -104,6 +112,13 @@ def main() -> None:
         )
 
     fwd = jax.jit(lambda v, e: model.apply(v, e, method=RangeFormer.forward_features)["logits"])
+    # FLOPs are counted on the same function with unchunked XLA attention: cost analysis
+    # counts a while loop's body once, so the CPU path's chunk loop would hide most of the
+    # attention (at 64x2048 it reported 594 of 1185 GFLOP).
+    unchunked = get_model("base", K, block_epsilon=1e-5, attn_implementation="xla")
+    count_fwd = jax.jit(
+        lambda v, e: unchunked.apply(v, e, method=RangeFormer.forward_features)["logits"]
+    )
 
     def loss(params, bs, e):
         logits = model.apply(
@@ -124,9 +139,7 @@ def main() -> None:
     for h, w in sizes:
         e = jax.random.normal(jax.random.key(1), (1, h, w, 128))
         compiled = fwd.lower(variables, e).compile()
-        ca = compiled.cost_analysis()
-        ca = ca[0] if isinstance(ca, list | tuple) else ca
-        flops = float(ca.get("flops", float("nan")))
+        flops = _forward_flops(count_fwd, variables, e)
         t_f = _timeit(lambda c=compiled, e=e: c(variables, e).block_until_ready(), reps)
         g = fwd_bwd.lower(variables["params"], variables["batch_stats"], e).compile()
         t_fb = _timeit(

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from rangeformer_jax.models import layers as L
+from rangeformer_jax.models.decoder import SemanticHead
 from rangeformer_jax.models.encoder import Encoder, drop_path_rates
 from rangeformer_jax.models.rangeformer import (
     VARIANTS,
@@ -108,6 +109,32 @@ def test_upsample_bilinear_half_pixel_values():
     np.testing.assert_allclose(got, 4.0 * src, atol=1e-6)
 
 
+def test_semantic_head_matches_concat_at_full_resolution():
+    """Eq. 4 computed literally (per-stage Linear, resize, concat, fuse; aux = Linear on H_i)
+    from the params: the folded per-stage matmuls compute the same function."""
+    feats = [
+        _rand(i, (2, 16 // s, 32 // s, c))
+        for i, (s, c) in enumerate(zip([1, 2, 4, 8], [8, 8, 12, 16], strict=True))
+    ]
+    head = SemanticHead(5, embed_dim=6)
+    variables = head.init(jax.random.key(0), feats, with_aux=True)
+    p = jax.tree.map(lambda a: a + 0.1 * _rand(3, a.shape), variables["params"])
+    logits, fused, aux = head.apply({**variables, "params": p}, feats, with_aux=True)
+    lin = lambda x, q: x @ np.asarray(q["kernel"], np.float64) + np.asarray(q["bias"], np.float64)
+    up = lambda z: np.asarray(jax.image.resize(z, (2, 16, 32, z.shape[-1]), "bilinear"), np.float64)
+    hs = [
+        up(jnp.asarray(lin(np.asarray(f, np.float64), p[f"linear_c_{i}"]), jnp.float32))
+        for i, f in enumerate(feats)
+    ]
+    pre = np.concatenate(hs, -1) @ np.asarray(p["linear_fuse"], np.float64)
+    bn = p["bn"]
+    want = np.maximum(pre / np.sqrt(1 + 1e-5) * np.asarray(bn["scale"]) + np.asarray(bn["bias"]), 0)
+    np.testing.assert_allclose(fused, want, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(logits, lin(want, p["classifier"]), rtol=1e-4, atol=1e-4)
+    for i, a in enumerate(aux):
+        np.testing.assert_allclose(a, lin(hs[i], p[f"aux_{i}"]), rtol=1e-4, atol=1e-4)
+
+
 # --------------------------------------------------------------------------- attention
 def _naive_attention(p, x, heads, r):
     """Plain-numpy efficient attention from the module's params (independent of the module)."""
@@ -149,6 +176,27 @@ def test_efficient_attention_matches_naive_and_chunking_is_exact(impl):
     g1 = jax.jit(jax.grad(lambda p: (mod.apply({"params": p}, x) ** 2).sum()))(params)
     g2 = jax.jit(jax.grad(lambda p: (chunked.apply({"params": p}, x) ** 2).sum()))(params)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), g1, g2)
+
+
+@pytest.mark.parametrize("query_chunk", [None, 8])
+def test_cpu_attention_gradient_matches_autodiff(query_chunk):
+    """The hand-written (flash) backward of the CPU path against autodiff of plain softmax
+    attention; batch 2 and several chunks exercise the per-image dk/dv accumulation."""
+    q, k, v = 2.0 * _rand(1, (2, 24, 3, 8)), 2.0 * _rand(2, (2, 6, 3, 8)), _rand(3, (2, 6, 3, 8))
+    g = _rand(9, q.shape)
+
+    def plain(q, k, v):
+        logits = jnp.einsum("btnd,bsnd->bnts", q, k) / np.sqrt(q.shape[-1])
+        return jnp.einsum("bnts,bsnd->btnd", jax.nn.softmax(logits, axis=-1), v)
+
+    heads = lambda q, k, v: L.attention(q, k, v, "heads", query_chunk)
+    np.testing.assert_allclose(heads(q, k, v), plain(q, k, v), atol=1e-5)
+    got = jax.jit(lambda *a: jax.vjp(heads, *a)[1](g))(q, k, v)
+    want = jax.vjp(plain, q, k, v)[1](g)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
+    assert L.cpu_query_chunk(24, 6, query_chunk) == (8 if query_chunk else 24)
+    assert L.cpu_query_chunk(131072, 2048) == L.CPU_LOGITS_BLOCK // 2048
 
 
 def test_attention_rejects_unknown_implementation():

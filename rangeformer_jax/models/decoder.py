@@ -7,7 +7,10 @@ weights can be imported); auxiliary head ``i`` = one Linear on ``H_i``, training
 Both Linear maps commute with bilinear upsampling (upsampling is linear with weights summing to
 one), so they are applied at each stage's own resolution and only their 256-channel (main) or
 C-channel (aux) results are upsampled. This computes exactly the same function as
-concatenating at full resolution, without the full-resolution 1024 -> 256 matmul.
+concatenating at full resolution, without the full-resolution 1024 -> 256 matmul. And since
+``H_i`` itself is only ever multiplied by a matrix (its ``linear_fuse`` block, the aux
+classifier), each stage's two maps are folded into one, ``F_i @ (W_i @ W_fuse_i)``: at stage 1
+(full resolution, 128 channels) that is one 128 -> 256 matmul instead of 128 -> 256 -> 256.
 """
 
 from __future__ import annotations
@@ -22,6 +25,23 @@ import jax.numpy as jnp
 from rangeformer_jax.models.layers import upsample_bilinear
 
 Dtype = Any
+
+
+class _DenseParams(nn.Module):
+    """The ``kernel [in, features]`` and ``bias [features]`` of an ``nn.Dense`` (same names,
+    initialisers and RNG streams), returned in the compute dtype for folding."""
+
+    features: int
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, in_features: int) -> tuple[jax.Array, jax.Array]:
+        kernel = self.param(
+            "kernel", nn.initializers.lecun_normal(), (in_features, self.features), self.param_dtype
+        )
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+        return kernel.astype(self.dtype), bias.astype(self.dtype)
 
 
 class SemanticHead(nn.Module):
@@ -56,12 +76,13 @@ class SemanticHead(nn.Module):
         ).astype(self.dtype)
         fused, aux = None, []
         for i, f in enumerate(feats):
-            z = nn.Dense(self.embed_dim, name=f"linear_c_{i}", **kw)(f)
-            y = z @ fuse_kernel[i * self.embed_dim : (i + 1) * self.embed_dim]
-            y = upsample_bilinear(y, size)
+            w, b = _DenseParams(self.embed_dim, name=f"linear_c_{i}", **kw)(f.shape[-1])
+            wf = fuse_kernel[i * self.embed_dim : (i + 1) * self.embed_dim]
+            y = upsample_bilinear(f @ (w @ wf) + b @ wf, size)
             fused = y if fused is None else fused + y
             if with_aux:
-                a = nn.Dense(self.num_classes, name=f"aux_{i}", **kw)(z)
+                wa, ba = _DenseParams(self.num_classes, name=f"aux_{i}", **kw)(self.embed_dim)
+                a = f @ (w @ wa) + (b @ wa + ba)
                 aux.append(upsample_bilinear(a, size).astype(jnp.float32))
         fused = nn.BatchNorm(
             use_running_average=not train,

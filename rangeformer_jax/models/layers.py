@@ -411,24 +411,106 @@ def _chunk_size(n: int, target: int) -> int:
     return best
 
 
-# Query-chunk size of the CPU attention path (cache-sized [chunk, S] logits per head).
-CPU_QUERY_CHUNK = 4096
+# Elements of one head's [query chunk, S] logits block on the CPU attention path: 8 MB of
+# float32 stays cache-resident (at 64x2048, 1024-query chunks run stage 1 ~1.5x faster
+# than 4096; benchmarks/model.py).
+CPU_LOGITS_BLOCK = 2**21
 
 
-def _attend_heads(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """Softmax attention head by head with plain 2-D matmuls: q [T, N, D], k/v [S, N, D].
+def cpu_query_chunk(t: int, s: int, query_chunk: int | None = None) -> int:
+    """Queries per chunk of the CPU path: the largest divisor of ``t`` with at most
+    :data:`CPU_LOGITS_BLOCK` logits per head (and at most ``query_chunk`` queries)."""
+    target = max(1, CPU_LOGITS_BLOCK // s)
+    if query_chunk:
+        target = min(target, query_chunk)
+    return _chunk_size(t, target)
 
-    On CPU this is ~3x faster than ``jax.nn.dot_product_attention``'s XLA lowering, whose
-    batched [B, N] dot_generals run on strided head slices.
+
+def _chunk_views(q: jax.Array, cs: int):
+    """Index helpers over the ``B * T/cs`` query chunks of ``q [B, T, N, D]``, batch-major."""
+    per_image = q.shape[1] // cs
+
+    def take(a, index, per_query=True):
+        a = jax.lax.dynamic_index_in_dim(a, index // per_image, 0, keepdims=False)
+        if not per_query:
+            return a
+        return jax.lax.dynamic_slice_in_dim(a, (index % per_image) * cs, cs, 0)
+
+    return per_image, take
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _cpu_attention(q: jax.Array, k: jax.Array, v: jax.Array, cs: int) -> jax.Array:
+    """Softmax attention over query chunks of ``cs``, head by head with plain 2-D matmuls.
+
+    q ``[B, T, N, D]``, k/v ``[B, S, N, D]`` -> ``[B, T, N, D]``. On CPU this is ~3x faster
+    than ``jax.nn.dot_product_attention``'s XLA lowering, whose batched [B, N] dot_generals
+    run on strided head slices. The backward (`_cpu_attention_bwd`) is the flash-attention
+    one: it keeps only q, k, v, the output and the per-query log-sum-exp, recomputes each
+    chunk's probabilities once and uses five matmuls per chunk and head (autodiff of a
+    checkpointed chunk needs six and more elementwise passes), with every large operand
+    untransposed.
     """
-    scale = jnp.asarray(q.shape[-1] ** -0.5, q.dtype)
-    outs = []
-    for n in range(q.shape[1]):
-        logits = (q[:, n, :] @ (k[:, n, :] * scale).T).astype(jnp.float32)
-        p = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
-        denom = jnp.sum(p, axis=-1, keepdims=True)
-        outs.append((p.astype(v.dtype) @ v[:, n, :]) / denom.astype(v.dtype))
-    return jnp.stack(outs, axis=1)
+    return _cpu_attention_fwd(q, k, v, cs)[0]
+
+
+def _cpu_attention_fwd(q, k, v, cs):
+    b, t, nh, d = q.shape
+    scale = jnp.asarray(d**-0.5, q.dtype)
+    per_image, take = _chunk_views(q, cs)
+
+    def chunk(index):
+        qc, kb, vb = take(q, index), take(k, index, False), take(v, index, False)
+        outs, lses = [], []
+        for n in range(nh):
+            logits = (qc[:, n] @ (kb[:, n] * scale).T).astype(jnp.float32)
+            m = jnp.max(logits, axis=-1, keepdims=True)
+            p = jnp.exp(logits - m)
+            denom = jnp.sum(p, axis=-1, keepdims=True)
+            outs.append((p.astype(v.dtype) @ vb[:, n]) / denom.astype(v.dtype))
+            lses.append((m + jnp.log(denom))[:, 0])
+        return jnp.stack(outs, axis=1), jnp.stack(lses, axis=1)
+
+    out, lse = jax.lax.map(chunk, jnp.arange(b * per_image))
+    out, lse = out.reshape(q.shape), lse.reshape(b, t, nh)
+    return out, (q, k, v, out, lse)
+
+
+def _cpu_attention_bwd(cs, res, dout):
+    q, k, v, out, lse = res
+    b, t, nh, d = q.shape
+    scale = jnp.asarray(d**-0.5, q.dtype)
+    per_image, take = _chunk_views(q, cs)
+    delta = jnp.sum(dout.astype(jnp.float32) * out.astype(jnp.float32), axis=-1)  # [B, T, N]
+
+    def body(carry, index):
+        dk, dv = carry
+        qc, doc, lc, dc = (take(a, index) for a in (q, dout, lse, delta))
+        kb, vb = take(k, index, False) * scale, take(v, index, False)
+        dqs, dks, dvs = [], [], []
+        for n in range(nh):
+            # Keys-major [S, cs] blocks: XLA's CPU dot copies a transposed [cs, S] operand,
+            # so every product below reads the large block as stored.
+            p = jnp.exp((kb[:, n] @ qc[:, n].T).astype(jnp.float32) - lc[None, :, n])
+            dvs.append(p.astype(v.dtype) @ doc[:, n])
+            dp = (vb[:, n] @ doc[:, n].T).astype(jnp.float32)
+            ds = (p * (dp - dc[None, :, n])).astype(q.dtype)
+            dqs.append((kb[:, n].T @ ds).T)
+            dks.append((ds @ qc[:, n]) * scale)
+        bi = index // per_image
+        add = lambda acc, x: jax.lax.dynamic_update_index_in_dim(
+            acc, jax.lax.dynamic_index_in_dim(acc, bi, 0, keepdims=False) + x, bi, 0
+        )
+        dk = add(dk, jnp.stack(dks, axis=1).astype(dk.dtype))
+        dv = add(dv, jnp.stack(dvs, axis=1).astype(dv.dtype))
+        return (dk, dv), jnp.stack(dqs, axis=1)
+
+    zeros = lambda a: jnp.zeros(a.shape, jnp.float32)
+    (dk, dv), dq = jax.lax.scan(body, (zeros(k), zeros(v)), jnp.arange(b * per_image))
+    return dq.reshape(q.shape).astype(q.dtype), dk.astype(k.dtype), dv.astype(v.dtype)
+
+
+_cpu_attention.defvjp(_cpu_attention_fwd, _cpu_attention_bwd)
 
 
 def attention(
@@ -442,27 +524,23 @@ def attention(
 
     ``implementation``: None picks ``"heads"`` on CPU and ``jax.nn.dot_product_attention``'s
     default (XLA, or cuDNN's fused kernel where it applies) elsewhere; "xla" / "cudnn" are
-    passed to ``dot_product_attention``; "heads" is :func:`_attend_heads` over query
-    chunks (at most :data:`CPU_QUERY_CHUNK` queries each). ``query_chunk``: process at
-    most that many queries at a time under ``lax.map`` + ``jax.checkpoint``, so the
-    [N, T, S] logits never exist whole (2 GB per stage-1 block at 64x2048 in float32) and
-    the backward recomputes them chunk by chunk.
+    passed to ``dot_product_attention``; "heads" is :func:`_cpu_attention`, always chunked
+    (:func:`cpu_query_chunk`). ``query_chunk``: process at most that many queries at a time
+    (under ``lax.map`` + ``jax.checkpoint`` off the "heads" path), so the [N, T, S] logits
+    never exist whole (2 GB per stage-1 block at 64x2048 in float32) and the backward
+    recomputes them chunk by chunk.
     """
     if implementation is None:
         implementation = "heads" if jax.default_backend() == "cpu" else None
-    b, t = q.shape[0], q.shape[1]
+    b, t, s = q.shape[0], q.shape[1], k.shape[1]
     if implementation == "heads":
-        attend = lambda q_: jax.vmap(_attend_heads)(q_, k, v)
-        # Larger chunks only cost memory here: remat's 16384 raised the compiled 64x2048
-        # train step's temp memory on CPU from 16.1 to 20.3 GB.
-        query_chunk = min(query_chunk or CPU_QUERY_CHUNK, CPU_QUERY_CHUNK)
-    elif implementation in (None, "xla", "cudnn"):
-        attend = lambda q_: jax.nn.dot_product_attention(q_, k, v, implementation=implementation)
-    else:
+        return _cpu_attention(q, k, v, cpu_query_chunk(t, s, query_chunk))
+    if implementation not in (None, "xla", "cudnn"):
         raise ValueError(
             f"attention implementation: expected None, 'heads', 'xla' or 'cudnn', "
             f"got {implementation!r}"
         )
+    attend = lambda q_: jax.nn.dot_product_attention(q_, k, v, implementation=implementation)
     if query_chunk is None or t <= query_chunk:
         return attend(q)
     cs = _chunk_size(t, query_chunk)
