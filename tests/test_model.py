@@ -109,6 +109,28 @@ def test_upsample_bilinear_half_pixel_values():
     np.testing.assert_allclose(got, 4.0 * src, atol=1e-6)
 
 
+@pytest.mark.parametrize("k,stride,size", [(3, 1, (8, 12)), (3, 2, (9, 14)), (5, 2, (8, 10))])
+def test_overlap_conv_matches_lax_conv_and_its_gradients(k, stride, size):
+    """The hand-written kernel gradient against autodiff of ``lax.conv`` (odd sizes too)."""
+    x, kernel = _rand(0, (2, *size, 6)), _rand(1, (k, k, 6, 5))
+    p = k // 2
+
+    def ref(x, w):
+        return jax.lax.conv_general_dilated(
+            x, w, (stride, stride), ((p, p), (p, p)), dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+
+    out = L.overlap_conv(x, kernel, stride)
+    np.testing.assert_allclose(out, ref(x, kernel), atol=1e-5)
+    g = _rand(2, out.shape)
+    got = jax.jit(lambda x, w: jax.vjp(lambda a, b: L.overlap_conv(a, b, stride), x, w)[1](g))(
+        x, kernel
+    )
+    want = jax.vjp(ref, x, kernel)[1](g)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
 def test_semantic_head_matches_concat_at_full_resolution():
     """Eq. 4 computed literally (per-stage Linear, resize, concat, fuse; aux = Linear on H_i)
     from the params: the folded per-stage matmuls compute the same function."""

@@ -11,6 +11,9 @@ Two convolutions are written without ``lax.conv`` because XLA's CPU convolution 
 * the kernel = stride = R key/value reduction conv as patchify + one matmul
   (:func:`patchify_conv`).
 
+The overlap patch embedding's conv keeps XLA's convolution but gets a hand-written kernel
+gradient (:func:`overlap_conv`).
+
 Both store their kernels in ``flax.linen.Conv`` layout, so :func:`reference_depthwise_conv` and
 :func:`reference_patchify_conv` (plain ``lax.conv_general_dilated``) compute the same function
 from the same parameters; the tests check that.
@@ -201,6 +204,65 @@ def reference_patchify_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | N
     return out if bias is None else out + bias.astype(x.dtype)
 
 
+def _conv_same(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+    p = kernel.shape[0] // 2
+    return jax.lax.conv_general_dilated(
+        x,
+        kernel,
+        window_strides=(stride, stride),
+        padding=((p, p), (p, p)),
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def overlap_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+    """k x k conv, zero padding k//2, stride s: ``[B, H, W, Cin]`` -> ``[B, Ho, Wo, Cout]``.
+
+    kernel ``[k, k, Cin, Cout]`` (``nn.Conv`` layout), k odd. The forward and the input
+    gradient are XLA's convolutions; the kernel gradient is written as k*k matmuls
+    ``window_ij^T @ dy`` (`_overlap_conv_bwd`): XLA's CPU weight-gradient convolution is 2x
+    slower (stage 1 at 64x384: 144 vs 73 ms).
+    """
+    return _conv_same(x, kernel, stride)
+
+
+def _overlap_conv_fwd(x, kernel, stride):
+    return _conv_same(x, kernel, stride), (x, kernel)
+
+
+def _overlap_conv_bwd(stride, res, dy):
+    x, kernel = res
+    k, cin, cout = kernel.shape[0], kernel.shape[2], kernel.shape[3]
+    _, vjp_x = jax.vjp(lambda x_: _conv_same(x_, kernel, stride), x)
+    (dx,) = vjp_x(dy)
+    p = k // 2
+    xp = jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0)))
+    ho, wo = dy.shape[1], dy.shape[2]
+    d2 = dy.reshape(-1, cout)
+    window = lambda i, j: jax.lax.slice(
+        xp,
+        (0, i, j, 0),
+        (xp.shape[0], i + stride * (ho - 1) + 1, j + stride * (wo - 1) + 1, cin),
+        (1, stride, stride, 1),
+    ).reshape(-1, cin)
+    dk = jnp.stack(
+        [
+            jnp.stack(
+                [
+                    jnp.matmul(window(i, j).T, d2, preferred_element_type=jnp.float32)
+                    for j in range(k)
+                ]
+            )
+            for i in range(k)
+        ]
+    )
+    return dx, dk.astype(kernel.dtype)
+
+
+overlap_conv.defvjp(_overlap_conv_fwd, _overlap_conv_bwd)
+
+
 def _phase_offsets(factor: int) -> list[float]:
     # Offset of output phase p from its source pixel, in (-0.5, 0.5) (half-pixel centres).
     return [(p + 0.5) / factor - 0.5 for p in range(factor)]
@@ -330,6 +392,32 @@ class RangeEmbedding(nn.Module):
         return x
 
 
+class OverlapConv(nn.Module):
+    """:func:`overlap_conv` with ``nn.Conv``'s params (``kernel [k, k, Cin, features]``,
+    ``bias``), initialisers and names, so checkpoints and weight import are unchanged."""
+
+    features: int
+    kernel_size: int = 3
+    stride: int = 1
+    dtype: Dtype = jnp.float32
+    param_dtype: Dtype = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k = self.kernel_size
+        if k % 2 != 1:
+            raise ValueError(f"OverlapConv: kernel_size must be odd, got {k}")
+        kernel = self.param(
+            "kernel",
+            nn.initializers.lecun_normal(),
+            (k, k, x.shape[-1], self.features),
+            self.param_dtype,
+        )
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
+        x = x.astype(self.dtype)
+        return overlap_conv(x, kernel.astype(self.dtype), self.stride) + bias.astype(self.dtype)
+
+
 class OverlapPatchEmbed(nn.Module):
     """Overlap patch embedding: k x k conv (padding k//2, stride s) then LayerNorm.
 
@@ -345,12 +433,10 @@ class OverlapPatchEmbed(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        p = self.patch_size // 2
-        x = nn.Conv(
+        x = OverlapConv(
             self.features,
-            (self.patch_size, self.patch_size),
-            strides=(self.stride, self.stride),
-            padding=((p, p), (p, p)),
+            self.patch_size,
+            self.stride,
             dtype=self.dtype,
             param_dtype=self.param_dtype,
             name="proj",
@@ -481,20 +567,22 @@ def _cpu_attention_bwd(cs, res, dout):
     b, t, nh, d = q.shape
     scale = jnp.asarray(d**-0.5, q.dtype)
     per_image, take = _chunk_views(q, cs)
-    delta = jnp.sum(dout.astype(jnp.float32) * out.astype(jnp.float32), axis=-1)  # [B, T, N]
 
     def body(carry, index):
         dk, dv = carry
-        qc, doc, lc, dc = (take(a, index) for a in (q, dout, lse, delta))
+        qc, doc, oc, lc = (take(a, index) for a in (q, dout, out, lse))
         kb, vb = take(k, index, False) * scale, take(v, index, False)
         dqs, dks, dvs = [], [], []
         for n in range(nh):
+            # rowsum(dout * out) per head on 2-D [cs, D] slices: XLA's CPU (YNNPACK) reduce
+            # fusion takes 50x longer on the whole 4-D [B, T, N, D] form (33 vs 0.7 ms).
+            dc = jnp.sum(doc[:, n].astype(jnp.float32) * oc[:, n].astype(jnp.float32), axis=-1)
             # Keys-major [S, cs] blocks: XLA's CPU dot copies a transposed [cs, S] operand,
             # so every product below reads the large block as stored.
             p = jnp.exp((kb[:, n] @ qc[:, n].T).astype(jnp.float32) - lc[None, :, n])
             dvs.append(p.astype(v.dtype) @ doc[:, n])
             dp = (vb[:, n] @ doc[:, n].T).astype(jnp.float32)
-            ds = (p * (dp - dc[None, :, n])).astype(q.dtype)
+            ds = (p * (dp - dc[None, :])).astype(q.dtype)
             dqs.append((kb[:, n].T @ ds).T)
             dks.append((ds @ qc[:, n]) * scale)
         bi = index // per_image
