@@ -568,15 +568,18 @@ def _cpu_attention_bwd(cs, res, dout):
     scale = jnp.asarray(d**-0.5, q.dtype)
     per_image, take = _chunk_views(q, cs)
 
+    # rowsum(dout * out) [B, T, N] as a contraction: written as multiply + sum, XLA's CPU
+    # (YNNPACK) reduce fusion takes 50x longer (33 vs 0.7 ms at 64x384), also when fused
+    # into the chunk loop's products.
+    delta = jnp.einsum("btnd,btnd->btn", dout, out, preferred_element_type=jnp.float32)
+
     def body(carry, index):
         dk, dv = carry
-        qc, doc, oc, lc = (take(a, index) for a in (q, dout, out, lse))
+        qc, doc, lc, dcs = (take(a, index) for a in (q, dout, lse, delta))
         kb, vb = take(k, index, False) * scale, take(v, index, False)
         dqs, dks, dvs = [], [], []
         for n in range(nh):
-            # rowsum(dout * out) per head on 2-D [cs, D] slices: XLA's CPU (YNNPACK) reduce
-            # fusion takes 50x longer on the whole 4-D [B, T, N, D] form (33 vs 0.7 ms).
-            dc = jnp.sum(doc[:, n].astype(jnp.float32) * oc[:, n].astype(jnp.float32), axis=-1)
+            dc = dcs[:, n]
             # Keys-major [S, cs] blocks: XLA's CPU dot copies a transposed [cs, S] operand,
             # so every product below reads the large block as stored.
             p = jnp.exp((kb[:, n] @ qc[:, n].T).astype(jnp.float32) - lc[None, :, n])
