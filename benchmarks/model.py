@@ -7,7 +7,8 @@ Measured in one run:
     (num_channels=128, patch 3, strides [1,2,2,2], depths/heads/R of ``base``), ratio printed;
   * FLOPs from XLA's cost analysis of our forward (counted with unchunked attention, see
     ``_forward_flops``), achieved FLOP/s, and that as a fraction of a large float32 matmul's
-    FLOP/s measured in the same run;
+    FLOP/s measured in the same run (the higher of the first reading and one taken just
+    before the size's timings: "mm ref");
   * train-step memory from the compiled step's ``memory_analysis()`` (temp = activations and
     workspace; batch 1, so this is the per-sample figure plus a small fixed workspace) for
     64x2048 vs 64x384, remat on/off, float32/bfloat16.
@@ -72,12 +73,17 @@ def main() -> None:
     K = args.classes
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, threads={args.threads}")
 
-    # ---- peak: large float32 matmul
+    # ---- peak: large float32 matmul. The host's speed drifts within minutes, so it is
+    # measured again before each size and the higher of that and the first reading is the
+    # reference for the row (the conservative choice for our share).
     n = 2048
     a = jax.random.normal(jax.random.key(0), (n, n))
     mm = jax.jit(lambda a: a @ a)
-    t_mm = _timeit(lambda: mm(a).block_until_ready(), 5)
-    peak = 2 * n**3 / t_mm
+
+    def matmul_rate() -> float:
+        return 2 * n**3 / _timeit(lambda: mm(a).block_until_ready(), 5)
+
+    peak = matmul_rate()
     print(f"float32 matmul {n}^3: {peak / 1e9:.1f} GFLOP/s")
 
     # HF's LayerNorm eps is torch's 1e-5; use it so that both compute the same function.
@@ -133,13 +139,14 @@ def main() -> None:
     print("\n== time, batch 1 (ours: encoder + semantic head on the 128-ch embedding) ==")
     print(
         f"{'size':>8} | {'fwd ours':>9} {'fwd HF':>8} {'HF/ours':>7} | {'f+b ours':>9} "
-        f"{'f+b HF':>8} {'HF/ours':>7} | {'GFLOP':>6} {'GFLOP/s':>8} {'of mm':>6}"
+        f"{'f+b HF':>8} {'HF/ours':>7} | {'GFLOP':>6} {'GFLOP/s':>8} {'mm ref':>7} {'of mm':>6}"
     )
     speed = []
     for h, w in sizes:
         e = jax.random.normal(jax.random.key(1), (1, h, w, 128))
         compiled = fwd.lower(variables, e).compile()
         flops = _forward_flops(count_fwd, variables, e)
+        ref = max(peak, matmul_rate())
         t_f = _timeit(lambda c=compiled, e=e: c(variables, e).block_until_ready(), reps)
         g = fwd_bwd.lower(variables["params"], variables["batch_stats"], e).compile()
         t_fb = _timeit(
@@ -166,9 +173,9 @@ def main() -> None:
         print(
             f"{h}x{w:<5} | {t_f * 1e3:7.0f}ms {hf_f * 1e3:6.0f}ms {hf_f / t_f:6.2f}x | "
             f"{t_fb * 1e3:7.0f}ms {hf_fb * 1e3:6.0f}ms {hf_fb / t_fb:6.2f}x | "
-            f"{flops / 1e9:6.1f} {rate / 1e9:8.1f} {rate / peak:5.0%}"
+            f"{flops / 1e9:6.1f} {rate / 1e9:8.1f} {ref / 1e9:7.1f} {rate / ref:5.0%}"
         )
-        speed.append((hf_f / t_f, rate / peak, hf_fb / t_fb))
+        speed.append((hf_f / t_f, rate / ref, hf_fb / t_fb))
     if speed:
         verdict = lambda ok: "met" if ok else "NOT met"
         f_min = min(x[0] for x in speed)
