@@ -41,6 +41,18 @@ class Bench:
     quick_args: tuple[str, ...]
     about: str
     paper: str = ""
+    # Another interpreter for this script: (environment variable, default path under the
+    # repo). Without either the section is kept as it was and the script is not run.
+    python: tuple[str, str] | None = None
+
+
+def interpreter(bench: Bench) -> str | None:
+    """The Python that runs ``bench``: this one, or its own (None when that is absent)."""
+    if bench.python is None:
+        return sys.executable
+    env, default = bench.python
+    path = os.environ.get(env) or str(REPO / default)
+    return path if pathlib.Path(path).is_file() else None
 
 
 BENCHES = (
@@ -92,11 +104,24 @@ BENCHES = (
         "Ours: encoder + semantic head of `base` on a 128-channel input, jitted; peer: Hugging "
         "Face `SegformerForSemanticSegmentation` with the same configuration, torch CPU, same "
         "threads. Targets: forward >= 2x the peer and >= 70% of the float32 matmul rate; "
-        "forward+backward >= the peer; STR step memory <= 25% of full width; bf16 + remat "
-        "<= 2.5 GB per 64x2048 sample. Memory comes from XLA's analysis of the compiled step "
-        "on the device present (on CPU, bf16 compute is upcast to f32, so its figures overstate "
-        "a GPU's).",
+        "forward+backward >= the peer; STR step memory <= 25% of full width. Memory comes from "
+        "XLA's analysis of the step compiled for the device present (on CPU, bf16 compute is "
+        "upcast to f32 and remat saves nothing, so its figures overstate a GPU's; the GPU "
+        "figures are in the gpu_memory section).",
         "Paper: 24.3M parameters.",
+    ),
+    Bench(
+        "gpu_memory",
+        "Train-step memory compiled for an H100, without a GPU (issue: model)",
+        (),
+        ("--quick",),
+        "The real train step of configs/kitti.py:base compiled by XLA's GPU compiler for an "
+        "H100 target (deviceless ahead-of-time compilation through the CUDA PJRT plugin; no "
+        "GPU or driver needed) and its `memory_analysis()`. Needs the plugin in its own "
+        "environment, `.venv-gpu-aot` (install command in the script's docstring). Targets: "
+        "bf16 + remat <= 2.5 GB per 64x2048 sample (batch 32 on one 80 GB GPU); STR step "
+        "memory <= 25% of full width.",
+        python=("RANGEFORMER_GPU_AOT_PYTHON", ".venv-gpu-aot/bin/python"),
     ),
     Bench(
         "inference",
@@ -175,8 +200,12 @@ def run(bench: Bench, quick: bool, timeout: int) -> tuple[str, bool]:
     """Run one script; (its BENCHMARKS.md section, whether it succeeded)."""
     args = bench.quick_args if quick else bench.args
     script = bench.name.removesuffix("_default_malloc")
-    cmd = [sys.executable, f"benchmarks/{script}.py", *args]
-    shown = shlex.join(["python", *cmd[1:]])
+    python = interpreter(bench)
+    assert python is not None, f"{bench.name}: no interpreter (checked by main)"
+    cmd = [python, f"benchmarks/{script}.py", *args]
+    shown = shlex.join(
+        ["python" if python == sys.executable else os.path.relpath(python, REPO), *cmd[1:]]
+    )
     print(f"== {bench.name}: {shown}", flush=True)
     ref0 = reference_ms()
     load0, t0 = _load(), time.time()
@@ -219,7 +248,7 @@ section is the verbatim output of one script, with the peer measured in the same
 Machine: {machine}.
 Absolute times depend on the machine's load (shown per section); ratios are measured in
 the same process and are the meaningful part. GPU figures appear here only when the
-scripts ran on a GPU.
+scripts ran on a GPU, except `gpu_memory`, which compiles for one without it.
 """
 
 
@@ -258,6 +287,10 @@ def main(argv=None) -> int:
     old = _sections(previous)
     new, failed = {}, []
     for n in names:
+        if interpreter(BY_NAME[n]) is None:
+            env, default = BY_NAME[n].python
+            print(f"== {n}: skipped, section kept: no {default} and ${env} is unset", flush=True)
+            continue
         new[n], ok = run(BY_NAME[n], args.quick, args.timeout)
         if not ok:
             failed.append(n)

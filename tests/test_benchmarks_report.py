@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
+import sys
 
 import pytest
 
@@ -41,3 +43,23 @@ def test_only_regenerates_the_named_section(tmp_path):
     assert text.endswith(manual) and "machine reference" in proj
     with pytest.raises(SystemExit):
         run_all.main(["--only", "nonexistent", "--out", str(out)])
+
+
+def test_a_script_whose_interpreter_is_absent_keeps_its_section(tmp_path, monkeypatch):
+    # gpu_memory runs under its own environment (.venv-gpu-aot); without it, `--only` must
+    # keep the recorded section rather than overwrite it with a failure.
+    env = "RANGEFORMER_TEST_NO_SUCH_PYTHON"
+    monkeypatch.delenv(env, raising=False)
+    bench = dataclasses.replace(run_all.BY_NAME["gpu_memory"], python=(env, "no/such/python"))
+    monkeypatch.setitem(run_all.BY_NAME, "gpu_memory", bench)
+    assert run_all.interpreter(bench) is None
+    assert run_all.interpreter(run_all.BY_NAME["model"]) == sys.executable
+    out = tmp_path / "BENCHMARKS.md"
+    kept = "<!-- bench:gpu_memory -->\n## recorded\n1.97 GB\n<!-- /bench:gpu_memory -->\n"
+    out.write_text("# Benchmarks\n\n" + kept)
+    assert run_all.main(["--only", "gpu_memory", "--out", str(out)]) == 0
+    assert run_all._sections(out.read_text())["gpu_memory"] == kept
+    fake = tmp_path / "python"
+    fake.write_text("")
+    monkeypatch.setenv(env, str(fake))
+    assert run_all.interpreter(bench) == str(fake)

@@ -44,7 +44,10 @@ def test_depthwise_conv_gradients_equal_lax_conv(k, path, monkeypatch):
     # for each way of computing the kernel gradient (row chunks on CPU, whole-array else).
     if path == "rows_of_one":
         monkeypatch.setattr(L, "CPU_DKERNEL_CHUNK", 9 * 12)  # one row of w*c per chunk
-    monkeypatch.setattr(L, "_dkernel_by_rows", lambda: path != "whole")
+    if path == "whole":  # the GPU form, run on this CPU
+        monkeypatch.setattr(
+            L, "_dwconv_dkernel_rows", lambda xp, dy, k: L._dwconv_dkernel_sums(xp, dy)
+        )
     x = _rand(3, (2, 7, 9, 12))
     kernel, bias, dy = _rand(4, (k, k, 1, 12)), _rand(5, (12,)), _rand(6, (2, 7, 9, 12))
     loss = lambda f: lambda *a: jnp.sum(f(*a) * dy)
@@ -53,6 +56,17 @@ def test_depthwise_conv_gradients_equal_lax_conv(k, path, monkeypatch):
     for g, w_ in zip(got, want, strict=True):
         assert g.shape == w_.shape
         np.testing.assert_allclose(g, w_, rtol=1e-4, atol=1e-4)
+
+
+def test_depthwise_conv_kernel_gradient_form_follows_the_lowering_platform():
+    # The row scan is the CPU form; a CUDA lowering (from this CPU host) must get the
+    # scan-free whole-array form, chosen per platform when lowering, not by the host.
+    x, kernel = _rand(0, (1, 8, 16, 4)), _rand(1, (3, 3, 1, 4))
+    g = jax.jit(jax.grad(lambda k_: jnp.sum(L.depthwise_conv(x, k_) ** 2)))
+    cpu = g.trace(kernel).lower(lowering_platforms=("cpu",)).as_text()
+    cuda = g.trace(kernel).lower(lowering_platforms=("cuda",)).as_text()
+    assert "stablehlo.while" in cpu
+    assert "stablehlo.while" not in cuda
 
 
 def test_patchify_conv_equals_lax_conv():

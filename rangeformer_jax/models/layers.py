@@ -93,35 +93,38 @@ def _dwconv_bwd(res, dy):
     # dx is the correlation of dy with the flipped kernel.
     dx = _shifted_sum(jnp.pad(dy, pad), kernel, h, w, flip=True).astype(x.dtype)
     xp = jnp.pad(x, pad)
-    if _dkernel_by_rows():
-        return dx, _dwconv_dkernel_rows(xp, dy, k).astype(kernel.dtype)
-    # dkernel[i, j] = sum over (b, h, w) of xp[:, i:i+h, j:j+w] * dy: one fused reduction
-    # each, accumulated in float32.
-    dk = jnp.stack(
-        [
-            jnp.stack(
-                [
-                    jnp.sum(xp[:, i : i + h, j : j + w, :] * dy, (0, 1, 2), dtype=jnp.float32)
-                    for j in range(k)
-                ]
-            )
-            for i in range(k)
-        ]
+    # Chosen when lowering, per target platform (a CUDA compile from a CPU host, deviceless or
+    # exported, gets the GPU form).
+    dk = jax.lax.platform_dependent(
+        xp, dy, cpu=lambda a, b: _dwconv_dkernel_rows(a, b, k), default=_dwconv_dkernel_sums
     )
     return dx, dk.astype(kernel.dtype)
+
+
+def _dwconv_dkernel_sums(xp: jax.Array, dy: jax.Array) -> jax.Array:
+    """The kernel gradient [k, k, C] (float32): dkernel[i, j] = sum over (b, h, w) of
+    xp[:, i:i+h, j:j+w] * dy, one fused reduction each (the form for GPUs)."""
+    h, w = dy.shape[1], dy.shape[2]
+    k = xp.shape[1] - h + 1
+    rows = [
+        jnp.stack(
+            [
+                jnp.sum(xp[:, i : i + h, j : j + w, :] * dy, (0, 1, 2), dtype=jnp.float32)
+                for j in range(k)
+            ]
+        )
+        for i in range(k)
+    ]
+    return jnp.stack(rows)
 
 
 # Elements of dy per row chunk in `_dwconv_dkernel_rows` (1 MB of float32: cache-sized).
 CPU_DKERNEL_CHUNK = 2**18
 
 
-def _dkernel_by_rows() -> bool:
-    # Only the CPU backend gains; on a GPU the scan would serialise small kernels.
-    return jax.default_backend() == "cpu"
-
-
 def _dwconv_dkernel_rows(xp: jax.Array, dy: jax.Array, k: int) -> jax.Array:
-    """The kernel gradient [k, k, C] (float32) accumulated over chunks of rows under a scan.
+    """The kernel gradient [k, k, C] (float32) accumulated over chunks of rows under a scan
+    (the form for CPUs; on a GPU the scan would serialise small kernels).
 
     XLA's CPU backend copies each shifted window out before its column reduction, so the
     k*k whole-array reductions cost 2-3x more than reducing cache-sized row chunks.

@@ -78,7 +78,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 
 # Query chunk used for the attention when remat is on (bounds the [heads, T, S] logits).
-DEFAULT_REMAT_QUERY_CHUNK = 16384
+# For an H100 target (benchmarks/gpu_memory.py), 4096 instead of 16384 takes the 64x2048
+# bf16 train step from 2.72 to 2.45 GB at batch 1.
+DEFAULT_REMAT_QUERY_CHUNK = 4096
 
 _DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
 
