@@ -9,8 +9,8 @@ CUDA PJRT plugin describes an H100 from a target config (compute capability 9.0,
 `rangeformer_jax.train` (configs/kitti.py:base: AdamW, every loss, main + aux heads) is
 lowered with shardings on it and compiled. `memory_analysis()` of that executable is what a
 GPU run would allocate, without autotuning (a real run may pick other GEMM workspaces).
-The attention is `jax.nn.dot_product_attention`'s XLA form, which is what the model uses
-on a GPU by default (`attn_implementation=None`).
+The model's backend-specific forms (attention, depthwise-conv gradient) are chosen per
+lowering platform, so this is the GPU form: `jax.nn.dot_product_attention`'s XLA lowering.
 
 It needs the CUDA plugin of the installed jax version, which is not a test dependency;
 keep it out of the main environment (an installed plugin without a driver logs an error
@@ -114,9 +114,6 @@ def step_memory(device, width, views, batch, dtype, remat):
     c = kitti.get_config("base")
     c.model.dtype = dtype
     c.model.remat = remat
-    # What `attn_implementation=None` resolves to on a GPU; set explicitly because the host
-    # that traces here is a CPU.
-    c.model.overrides = {"attn_implementation": "xla"}
     c.data.width = width
     c.data.str_views = views
     c.optim.batch_size = batch
@@ -166,26 +163,30 @@ def main(argv=None) -> None:
     sizes = (("full", 2048, 1), ("STR Z=5", 1920, 5))
     print("\n| setting | image | dtype | remat | batch | temp GB | total GB | per sample GB |")
     print("|---|---|---|---|---|---|---|---|")
-    per_sample = {}
+    per_sample, temps = {}, {}
     for dtype, remat in settings:
         for batch in (1, a.batch) if (dtype, remat) == ("bfloat16", True) else (1,):
             for name, width, views in sizes:
                 t0 = time.perf_counter()
                 temp, total = step_memory(device, width, views, batch, dtype, remat)
                 per_sample[(name, dtype, remat, batch)] = total / batch
+                temps[(name, dtype, remat, batch)] = temp
                 print(
                     f"| {name} | 64x{width // views} | {dtype} | {remat} | {batch} | "
                     f"{temp:.2f} | {total:.2f} | {total / batch:.2f} |  "
                     f"<!-- {time.perf_counter() - t0:.0f} s -->",
                     flush=True,
                 )
-    print()
+    # The step's own memory (temp: activations and workspace); params and optimiser state
+    # (0.33 GB) are the same at both widths and would dominate STR at batch 1.
+    print("\nSTR 64x384 / full 64x2048, step temp memory:")
+    ratios = []
     for dtype, remat in settings:
-        r = per_sample[("STR Z=5", dtype, remat, 1)] / per_sample[("full", dtype, remat, 1)]
-        print(f"STR / full width, batch 1 ({dtype}, remat={remat}): {r:.0%}")
-    worst = max(
-        per_sample[("STR Z=5", d, r, 1)] / per_sample[("full", d, r, 1)] for d, r in settings
-    )
+        for batch in (1, a.batch) if (dtype, remat) == ("bfloat16", True) else (1,):
+            r = temps[("STR Z=5", dtype, remat, batch)] / temps[("full", dtype, remat, batch)]
+            ratios.append(r)
+            print(f"  {dtype}, remat={remat}, batch {batch}: {r:.0%}")
+    worst = max(ratios)
     full1 = per_sample[("full", "bfloat16", True, 1)]
     full_b = per_sample[("full", "bfloat16", True, a.batch)]
     met = lambda ok: "met" if ok else "NOT met"

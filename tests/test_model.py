@@ -69,6 +69,19 @@ def test_depthwise_conv_kernel_gradient_form_follows_the_lowering_platform():
     assert "stablehlo.while" not in cuda
 
 
+def test_attention_form_follows_the_lowering_platform():
+    # implementation=None: the chunked head loop (a while loop) on CPU, the library's
+    # attention for CUDA, chosen when lowering even though this host is a CPU.
+    q, k = _rand(0, (1, 64, 2, 8)), _rand(1, (1, 16, 2, 8))
+    f = jax.jit(lambda q_, k_: L.attention(q_, k_, k_))
+    cpu = f.trace(q, k).lower(lowering_platforms=("cpu",)).as_text()
+    cuda = f.trace(q, k).lower(lowering_platforms=("cuda",)).as_text()
+    assert "stablehlo.while" in cpu
+    assert "stablehlo.while" not in cuda
+    want = jax.nn.dot_product_attention(q, k, k, implementation="xla")
+    np.testing.assert_allclose(f(q, k), want, atol=1e-5)
+
+
 def test_patchify_conv_equals_lax_conv():
     for r, (h, w) in [(1, (4, 6)), (2, (8, 10)), (4, (10, 13)), (8, (16, 64))]:
         x = _rand(r, (2, h, w, 5))

@@ -616,8 +616,8 @@ def attention(
 ) -> jax.Array:
     """softmax(q k^T / sqrt(D)) v for q ``[B, T, N, D]``, k/v ``[B, S, N, D]`` -> ``[B, T, N, D]``.
 
-    ``implementation``: None picks ``"heads"`` on CPU and ``jax.nn.dot_product_attention``'s
-    default (XLA, or cuDNN's fused kernel where it applies) elsewhere; "xla" / "cudnn" are
+    ``implementation``: None picks, per lowering platform, ``"heads"`` on CPU and
+    ``jax.nn.dot_product_attention``'s default (XLA) elsewhere; "xla" / "cudnn" are
     passed to ``dot_product_attention``; "heads" is :func:`_cpu_attention`, always chunked
     (:func:`cpu_query_chunk`). ``query_chunk``: process at most that many queries at a time
     (under ``lax.map`` + ``jax.checkpoint`` off the "heads" path), so the [N, T, S] logits
@@ -625,15 +625,29 @@ def attention(
     recomputes them chunk by chunk.
     """
     if implementation is None:
-        implementation = "heads" if jax.default_backend() == "cpu" else None
-    b, t, s = q.shape[0], q.shape[1], k.shape[1]
+        # Chosen per lowering platform, not by the host that traces: an export for
+        # ("cpu", "cuda") or a CUDA compile from a CPU host gets the fused/XLA form on CUDA.
+        return jax.lax.platform_dependent(
+            q,
+            k,
+            v,
+            cpu=lambda *a: attention(*a, "heads", query_chunk),
+            default=lambda *a: _library_attention(*a, None, query_chunk),
+        )
     if implementation == "heads":
-        return _cpu_attention(q, k, v, cpu_query_chunk(t, s, query_chunk))
-    if implementation not in (None, "xla", "cudnn"):
+        return _cpu_attention(q, k, v, cpu_query_chunk(q.shape[1], k.shape[1], query_chunk))
+    if implementation not in ("xla", "cudnn"):
         raise ValueError(
             f"attention implementation: expected None, 'heads', 'xla' or 'cudnn', "
             f"got {implementation!r}"
         )
+    return _library_attention(q, k, v, implementation, query_chunk)
+
+
+def _library_attention(q, k, v, implementation: str | None, query_chunk: int | None):
+    """``jax.nn.dot_product_attention`` (its ``implementation``), over query chunks of at
+    most ``query_chunk`` under ``lax.map`` + ``jax.checkpoint``."""
+    b, t = q.shape[0], q.shape[1]
     attend = lambda q_: jax.nn.dot_product_attention(q_, k, v, implementation=implementation)
     if query_chunk is None or t <= query_chunk:
         return attend(q)
