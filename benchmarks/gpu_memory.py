@@ -108,15 +108,10 @@ def step_memory(device, width, views, batch, dtype, remat):
     from jax.sharding import Mesh, NamedSharding
     from jax.sharding import PartitionSpec as P
 
-    from configs import kitti
+    from benchmarks.train_throughput import step_config, total_bytes
     from rangeformer_jax import train
 
-    c = kitti.get_config("base")
-    c.model.dtype = dtype
-    c.model.remat = remat
-    c.data.width = width
-    c.data.str_views = views
-    c.optim.batch_size = batch
+    c = step_config("base", width, views, batch, dtype, remat)
     mesh = Mesh(np.asarray([device]), (train.DATA_AXIS,))
     model = train.build_model(c)
     tx = train.make_optimizer(c, 1000)
@@ -134,13 +129,7 @@ def step_memory(device, width, views, batch, dtype, remat):
         "label": jax.ShapeDtypeStruct((batch, h, w), np.int32, sharding=per_batch),
     }
     mem = step.lower(state, batch_spec).compile().memory_analysis()
-    total = (
-        mem.argument_size_in_bytes
-        + mem.temp_size_in_bytes
-        + mem.output_size_in_bytes
-        - mem.alias_size_in_bytes
-    )
-    return mem.temp_size_in_bytes / 1e9, total / 1e9
+    return mem.temp_size_in_bytes / 1e9, total_bytes(mem) / 1e9
 
 
 def main(argv=None) -> None:

@@ -25,7 +25,8 @@ from configs import kitti  # noqa: E402
 from rangeformer_jax import train  # noqa: E402
 
 
-def measure(variant, width, views, batch, steps, dtype, remat):
+def step_config(variant, width, views, batch, dtype, remat):
+    """configs/kitti.py:base with the model and image settings of one measurement."""
     c = kitti.get_config("base")
     c.model.variant = variant
     c.model.dtype = dtype
@@ -34,6 +35,22 @@ def measure(variant, width, views, batch, steps, dtype, remat):
     c.data.str_views = views
     c.optim.batch_size = batch
     c.mesh.data = 1
+    return c
+
+
+def total_bytes(mem) -> int:
+    """A compiled step's footprint from its memory analysis: arguments + temporaries +
+    outputs, less the donated (aliased) part."""
+    return (
+        mem.argument_size_in_bytes
+        + mem.temp_size_in_bytes
+        + mem.output_size_in_bytes
+        - mem.alias_size_in_bytes
+    )
+
+
+def measure(variant, width, views, batch, steps, dtype, remat):
+    c = step_config(variant, width, views, batch, dtype, remat)
     mesh = train.make_mesh(c)
     model = train.build_model(c)
     tx = train.make_optimizer(c, 1000)
@@ -48,14 +65,7 @@ def measure(variant, width, views, batch, steps, dtype, remat):
     b = train.shard_batch(batch_np, mesh)
     compiled = step.lower(state, b).compile()
     mem = compiled.memory_analysis()
-    total = None
-    if mem is not None:
-        total = (
-            mem.argument_size_in_bytes
-            + mem.temp_size_in_bytes
-            + mem.output_size_in_bytes
-            - mem.alias_size_in_bytes
-        )
+    total = None if mem is None else total_bytes(mem)
     state, m = step(state, b)
     jax.block_until_ready(m["loss"])
     t0 = time.perf_counter()
