@@ -1,6 +1,6 @@
 """Train-step memory of the base model compiled for an H100, on a machine without a GPU.
 
-    python benchmarks/gpu_memory.py                 # batch 1 table + batch 32 (~12 min)
+    python benchmarks/gpu_memory.py                 # batch 1 table + batch 32 (~20 min)
     python benchmarks/gpu_memory.py --quick         # bf16 + remat only
 
 XLA's GPU compiler runs here without a device ("deviceless" ahead-of-time compilation): the
@@ -16,9 +16,9 @@ It needs the CUDA plugin of the installed jax version, which is not a test depen
 keep it out of the main environment (an installed plugin without a driver logs an error
 at every import):
 
+    V=$(python -c 'import jax; print(jax.__version__)')   # the main environment's jax
     python -m venv .venv-gpu-aot
-    .venv-gpu-aot/bin/pip install -e . "jax-cuda12-plugin==$(python -c 'import jax; \
-print(jax.__version__)')" "jax-cuda12-pjrt==<same>"
+    .venv-gpu-aot/bin/pip install -e . "jax==$V" "jax-cuda12-plugin==$V" "jax-cuda12-pjrt==$V"
     .venv-gpu-aot/bin/python benchmarks/gpu_memory.py
 
 `python -m benchmarks` runs it with `.venv-gpu-aot/bin/python` (or $RANGEFORMER_GPU_AOT_PYTHON)
