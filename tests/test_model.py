@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
+
 import jax
 import jax.numpy as jnp
 import ml_collections
 import numpy as np
 import pytest
 
+from rangeformer_jax.models import cpu_kernels
 from rangeformer_jax.models import layers as L
 from rangeformer_jax.models.decoder import SemanticHead
 from rangeformer_jax.models.encoder import Encoder, drop_path_rates
@@ -38,18 +41,23 @@ def test_depthwise_conv_equals_lax_conv(k):
 
 
 @pytest.mark.parametrize("k", [3, 5])
-@pytest.mark.parametrize("path", ["rows", "rows_of_one", "whole"])
+@pytest.mark.parametrize("path", ["cpu_kernel", "rows", "rows_of_one", "whole"])
 def test_depthwise_conv_gradients_equal_lax_conv(k, path, monkeypatch):
     # depthwise_conv has a hand-written backward pass: check it against autodiff of lax.conv,
-    # for each way of computing the kernel gradient (row chunks on CPU, whole-array else).
+    # for each way of computing the kernel gradient (the C++ kernel and the row chunks on CPU,
+    # whole-array reductions elsewhere). 40 channels: two 16-lane blocks and a tail.
+    if path == "cpu_kernel" and not cpu_kernels.available():
+        pytest.skip(f"CPU kernels unavailable: {cpu_kernels.why_unavailable()}")
+    if path != "cpu_kernel":
+        monkeypatch.setattr(cpu_kernels, "available", lambda: False)
     if path == "rows_of_one":
-        monkeypatch.setattr(L, "CPU_DKERNEL_CHUNK", 9 * 12)  # one row of w*c per chunk
+        monkeypatch.setattr(L, "CPU_DKERNEL_CHUNK", 9 * 40)  # one row of w*c per chunk
     if path == "whole":  # the GPU form, run on this CPU
         monkeypatch.setattr(
             L, "_dwconv_dkernel_rows", lambda xp, dy, k: L._dwconv_dkernel_sums(xp, dy)
         )
-    x = _rand(3, (2, 7, 9, 12))
-    kernel, bias, dy = _rand(4, (k, k, 1, 12)), _rand(5, (12,)), _rand(6, (2, 7, 9, 12))
+    x = _rand(3, (2, 7, 9, 40))
+    kernel, bias, dy = _rand(4, (k, k, 1, 40)), _rand(5, (40,)), _rand(6, (2, 7, 9, 40))
     loss = lambda f: lambda *a: jnp.sum(f(*a) * dy)
     got = jax.grad(loss(L.depthwise_conv), argnums=(0, 1, 2))(x, kernel, bias)
     want = jax.grad(loss(L.reference_depthwise_conv), argnums=(0, 1, 2))(x, kernel, bias)
@@ -58,15 +66,38 @@ def test_depthwise_conv_gradients_equal_lax_conv(k, path, monkeypatch):
         np.testing.assert_allclose(g, w_, rtol=1e-4, atol=1e-4)
 
 
+def test_cpu_kernels_build_where_a_compiler_exists():
+    # CI has g++: a build failure there must not silently fall back to the slow form.
+    if cpu_kernels._compiler() is None:
+        pytest.skip("no C++ compiler on this machine")
+    if os.environ.get(cpu_kernels.ENV_DISABLE):
+        pytest.skip(f"{cpu_kernels.ENV_DISABLE} is set")
+    assert cpu_kernels.available(), cpu_kernels.why_unavailable()
+
+
+def test_cpu_dkernel_split_over_threads_equals_rows():
+    # Large enough (9.4M multiply-adds) to be split into parts on the intra-op threads.
+    if not cpu_kernels.available():
+        pytest.skip(f"CPU kernels unavailable: {cpu_kernels.why_unavailable()}")
+    x, dy = _rand(7, (2, 32, 64, 256)), _rand(8, (2, 32, 64, 256))
+    got = jax.jit(lambda a, b: cpu_kernels.dwconv_dkernel(a, b, 3))(x, dy)
+    xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)))
+    want = jax.jit(lambda a, b: L._dwconv_dkernel_rows(a, b, 3))(xp, dy)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-3)
+    with pytest.raises(ValueError, match="must be equal rank-4"):
+        cpu_kernels.dwconv_dkernel(x, dy[:1], 3)
+
+
 def test_depthwise_conv_kernel_gradient_form_follows_the_lowering_platform():
-    # The row scan is the CPU form; a CUDA lowering (from this CPU host) must get the
-    # scan-free whole-array form, chosen per platform when lowering, not by the host.
+    # The C++ kernel (else the row scan) is the CPU form; a CUDA lowering (from this CPU
+    # host) must get the whole-array form, chosen per platform when lowering, not by the host.
     x, kernel = _rand(0, (1, 8, 16, 4)), _rand(1, (3, 3, 1, 4))
     g = jax.jit(jax.grad(lambda k_: jnp.sum(L.depthwise_conv(x, k_) ** 2)))
     cpu = g.trace(kernel).lower(lowering_platforms=("cpu",)).as_text()
     cuda = g.trace(kernel).lower(lowering_platforms=("cuda",)).as_text()
-    assert "stablehlo.while" in cpu
-    assert "stablehlo.while" not in cuda
+    cpu_form = cpu_kernels.TARGET if cpu_kernels.available() else "stablehlo.while"
+    assert cpu_form in cpu
+    assert "stablehlo.while" not in cuda and cpu_kernels.TARGET not in cuda
 
 
 def test_attention_form_follows_the_lowering_platform():

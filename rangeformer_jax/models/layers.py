@@ -30,6 +30,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rangeformer_jax.models import cpu_kernels
+
 Dtype = Any
 
 # Exact (erf) GELU, as in SegFormer/MiT, so that imported weights compute the same function.
@@ -92,13 +94,24 @@ def _dwconv_bwd(res, dy):
     pad = ((0, 0), (p, p), (p, p), (0, 0))
     # dx is the correlation of dy with the flipped kernel.
     dx = _shifted_sum(jnp.pad(dy, pad), kernel, h, w, flip=True).astype(x.dtype)
-    xp = jnp.pad(x, pad)
     # Chosen when lowering, per target platform (a CUDA compile from a CPU host, deviceless or
     # exported, gets the GPU form).
     dk = jax.lax.platform_dependent(
-        xp, dy, cpu=lambda a, b: _dwconv_dkernel_rows(a, b, k), default=_dwconv_dkernel_sums
+        x,
+        dy,
+        cpu=lambda a, b: _dwconv_dkernel_cpu(a, b, k),
+        default=lambda a, b: _dwconv_dkernel_sums(jnp.pad(a, pad), b),
     )
     return dx, dk.astype(kernel.dtype)
+
+
+def _dwconv_dkernel_cpu(x: jax.Array, dy: jax.Array, k: int) -> jax.Array:
+    """The kernel gradient on CPU: the C++ kernel (:mod:`cpu_kernels`, one pass over x and
+    dy on the intra-op threads, 3x faster) where it could be built, else the row scan."""
+    if k in (1, 3, 5, 7) and cpu_kernels.available():
+        return cpu_kernels.dwconv_dkernel(x, dy, k)
+    p = k // 2
+    return _dwconv_dkernel_rows(jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0))), dy, k)
 
 
 def _dwconv_dkernel_sums(xp: jax.Array, dy: jax.Array) -> jax.Array:
