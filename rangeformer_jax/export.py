@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rangeformer_jax.models import cpu_kernels
+
 FORMAT = "rangeformer-jax-export/1"
 
 
@@ -78,7 +80,10 @@ def export_forward(
         abstract = lambda t: jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), t)  # noqa: E731
         args = (abstract(params), abstract(bs), images)
     kw = {} if platforms is None else {"platforms": tuple(platforms)}
-    exported = jax.export.export(jax.jit(fn), **kw)(*args)
+    # The file must run with jax alone: trace with the pure-JAX forms, not this package's
+    # CPU kernels (custom calls that a loading process would not have registered).
+    with cpu_kernels.disabled():
+        exported = jax.export.export(jax.jit(fn), **kw)(*args)
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")

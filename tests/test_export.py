@@ -27,6 +27,8 @@ def test_export_round_trip_matches_the_original(tmp_path):
         model, params, stats, SHAPE, tmp_path / "rf.jaxexport", class_names=["a"] * 20
     )
     fn = export.load_exported(path)  # only jax.export from here on
+    # traced with the pure-JAX forms: no custom call that needs this package's CPU kernels
+    assert "@rangeformer_" not in fn.exported.mlir_module()
     got = fn(images)["logits"]
     assert got.shape == (2, 16, 32, 20)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-5)

@@ -1,9 +1,11 @@
 """Hand-written CPU kernels, built on first use and called as XLA FFI custom calls.
 
 Only for operations whose XLA CPU forms are far from the machine's speed. At present one:
-the kernel gradient of the Mix-FFN's 3x3 depthwise conv (``kernels/dwconv_dkernel.cc``),
-which XLA runs either as a copy per shifted window or as many small reductions (3x slower at
-stage 1 of 64x384, 5% of a train step; ``benchmarks/model.py``).
+the kernel gradient of the Mix-FFN's 3x3 depthwise conv (``kernels/depthwise_conv.cc``),
+which XLA runs as a copy per shifted window or as many small reductions. The kernel makes
+one pass over x and dy, split by rows over XLA's intra-op threads: 3x faster at stage 1 of
+64x384 (27 vs 89 ms), 8% of the model's forward+backward there. (A C++ forward conv was
+tried too: XLA's fusion of pad, shifted adds, bias and GELU was as fast.)
 
 The C++ source is compiled with the host's C++ compiler (``$CXX``, else ``g++``, else
 ``c++``) against jaxlib's FFI headers, ``-O3 -march=native``, into a cache directory
@@ -16,6 +18,7 @@ compute the same values (the tests check both).
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import hashlib
 import os
@@ -30,13 +33,30 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-_SOURCE = Path(__file__).with_name("kernels") / "dwconv_dkernel.cc"
-_SYMBOL = "RangeformerDwconvDkernel"
-TARGET = "rangeformer_dwconv_dkernel"
+_SOURCE = Path(__file__).with_name("kernels") / "depthwise_conv.cc"
+# FFI target name -> handler symbol in the library.
+TARGETS = {
+    "rangeformer_dwconv_dkernel": "RangeformerDwconvDkernel",
+}
 ENV_DISABLE = "RANGEFORMER_JAX_CPU_KERNELS"
 
 _lock = threading.Lock()
 _state: dict[str, object] = {}
+_disabled = 0
+
+
+@contextlib.contextmanager
+def disabled():
+    """Within this block :func:`available` is False, so traced code uses the pure-JAX forms
+    (for ``jax.export``: a serialized program must not call this library's kernels)."""
+    global _disabled
+    with _lock:
+        _disabled += 1
+    try:
+        yield
+    finally:
+        with _lock:
+            _disabled -= 1
 
 
 def cache_dir() -> Path:
@@ -72,7 +92,7 @@ def _build() -> Path:
             s.encode() for s in (_SOURCE.read_text(), " ".join(cmd), jax.__version__, _cpu_flags())
         )
     ).hexdigest()[:16]
-    out = cache_dir() / f"dwconv_dkernel-{key}.so"
+    out = cache_dir() / f"depthwise_conv-{key}.so"
     if out.exists():
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -95,6 +115,8 @@ def _build() -> Path:
 def available() -> bool:
     """Whether the CPU kernels are built and registered (builds them on the first call)."""
     with _lock:
+        if _disabled:
+            return False
         if "ok" in _state:
             return bool(_state["ok"])
         ok = False
@@ -103,9 +125,10 @@ def available() -> bool:
         else:
             try:
                 lib = ctypes.cdll.LoadLibrary(str(_build()))
-                jax.ffi.register_ffi_target(
-                    TARGET, jax.ffi.pycapsule(getattr(lib, _SYMBOL)), platform="cpu"
-                )
+                for target, symbol in TARGETS.items():
+                    jax.ffi.register_ffi_target(
+                        target, jax.ffi.pycapsule(getattr(lib, symbol)), platform="cpu"
+                    )
                 _state["lib"] = lib  # keep the library loaded
                 ok = True
             except Exception as err:  # noqa: BLE001 - any failure means: use the JAX form
@@ -134,7 +157,7 @@ def dwconv_dkernel(x: jax.Array, dy: jax.Array, k: int) -> jax.Array:
     if x.shape != dy.shape or x.ndim != 4:
         raise ValueError(f"dwconv_dkernel: x {x.shape} and dy {dy.shape} must be equal rank-4")
     call = jax.ffi.ffi_call(
-        TARGET,
+        "rangeformer_dwconv_dkernel",
         jax.ShapeDtypeStruct((k, k, x.shape[-1]), jnp.float32),
         vmap_method="sequential",
     )

@@ -1,12 +1,12 @@
 // Kernel gradient of a stride-1, zero-'same'-padded depthwise convolution, as an XLA FFI
-// custom call for the CPU (see rangeformer_jax/models/cpu_kernels.py).
+// custom call for the CPU (see rangeformer_jax/models/cpu_kernels.py). p = k / 2, k odd.
 //
 //   dkernel[i, j, c] = sum_{b, h, w} x[b, h + i - p, w + j - p, c] * dy[b, h, w, c]
 //
-// x, dy: [B, H, W, C] float32 (channels minor); dkernel: [k, k, C] float32, p = k / 2.
-// One pass over x and dy: for each output row, the k*k*C accumulators stay in L1 and the
-// channel loop is contiguous (vectorised by the compiler). XLA's own forms either copy each
-// shifted window out before reducing it or dispatch many small reductions.
+// x, dy: [B, H, W, C] float32 (channels minor); dkernel: [k, k, C] float32. One pass over
+// x and dy, with a block of kLanes channels' k*k sums in registers across each row, split by
+// rows over XLA's intra-op threads. XLA's own forms copy each shifted window out before
+// reducing it or dispatch many small reductions.
 #include <algorithm>
 #include <atomic>
 #include <cstdint>
@@ -29,7 +29,33 @@ inline Vec Load(const float* p) {
   return v;
 }
 inline void Store(float* p, Vec v) { __builtin_memcpy(p, &v, sizeof(v)); }
-}  // namespace
+
+// Runs fn(part) for part in [0, parts) on this thread and on tasks of XLA's intra-op pool.
+// Parts are claimed through an atomic counter; the caller only waits for parts another
+// thread has claimed (and so is running): a task that starts late finds nothing left, so a
+// busy pool cannot deadlock it.
+template <typename Fn>
+void ParallelParts(ffi::ThreadPool& pool, int64_t parts, Fn fn) {
+  struct Shared {
+    std::atomic<int64_t> next{0};
+    std::atomic<int64_t> done{0};
+  };
+  auto shared = std::make_shared<Shared>();
+  auto work = [shared, parts, fn]() {
+    for (int64_t t; (t = shared->next.fetch_add(1)) < parts;) {
+      fn(t);
+      shared->done.fetch_add(1, std::memory_order_release);
+    }
+  };
+  for (int64_t t = 1; t < parts; ++t) pool.Schedule(decltype(work)(work));
+  work();
+  while (shared->done.load(std::memory_order_acquire) < parts) std::this_thread::yield();
+}
+
+int64_t NumParts(ffi::ThreadPool& pool, int64_t rows, int64_t work) {
+  const int64_t threads = std::max<int64_t>(1, pool.num_threads());
+  return std::max<int64_t>(1, std::min({threads, rows, work / kMinWorkPerPart}));
+}
 
 // One output row h and channels [c0, c0 + kLanes): adds the K*K sums over w into acc.
 // Rows of x outside the image point at `zero`.
@@ -61,7 +87,7 @@ inline void RowBlock(const float* const* xrows, const float* drow, int64_t W, in
 }
 
 template <int K>
-static void Accumulate(const float* xs, const float* ds, int64_t H, int64_t W, int64_t C,
+void Accumulate(const float* xs, const float* ds, int64_t H, int64_t W, int64_t C,
                        int64_t r0, int64_t r1, double* total) {
   constexpr int P = K / 2;
   std::vector<float> zero(W * C, 0.0f);
@@ -98,7 +124,7 @@ static void Accumulate(const float* xs, const float* ds, int64_t H, int64_t W, i
   }
 }
 
-static ffi::Error DwconvDkernel(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x,
+ffi::Error DwconvDkernel(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x,
                                 ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dk,
                                 int64_t k) {
   auto xd = x.dimensions();
@@ -119,48 +145,33 @@ static ffi::Error DwconvDkernel(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x,
   if (k != 1 && k != 3 && k != 5 && k != 7) {
     return ffi::Error::InvalidArgument("dwconv_dkernel: k must be 1, 3, 5 or 7");
   }
-  // Rows (b, h) are split into parts, each with its own double totals, claimed through an
-  // atomic counter by this thread and by tasks on XLA's intra-op pool. The caller only waits
-  // for parts another thread has claimed (and so is running): a task that starts late finds
-  // nothing left, so a busy pool cannot deadlock it.
+  // Rows (b, h) are split into parts, each with its own double totals.
   const int64_t rows = B * H;
-  const int64_t per_row = W * C * k * k;
-  const int64_t threads = std::max<int64_t>(1, pool.num_threads());
-  const int64_t parts = std::max<int64_t>(
-      1, std::min({threads, rows, (rows * per_row) / kMinWorkPerPart}));
-  struct Shared {
-    std::atomic<int64_t> next{0};
-    std::atomic<int64_t> done{0};
-    std::vector<std::vector<double>> totals;
-  };
-  auto shared = std::make_shared<Shared>();
-  shared->totals.assign(parts, std::vector<double>(k * k * C, 0.0));
+  const int64_t parts = NumParts(pool, rows, rows * W * C * k * k);
+  std::vector<std::vector<double>> totals(parts, std::vector<double>(k * k * C, 0.0));
   const float* xs = x.typed_data();
   const float* ds = dy.typed_data();
-  auto work = [shared, xs, ds, H, W, C, k, rows, parts]() {
-    for (int64_t t; (t = shared->next.fetch_add(1)) < parts;) {
-      const int64_t r0 = rows * t / parts, r1 = rows * (t + 1) / parts;
-      double* total = shared->totals[t].data();
-      switch (k) {
-        case 1: Accumulate<1>(xs, ds, H, W, C, r0, r1, total); break;
-        case 3: Accumulate<3>(xs, ds, H, W, C, r0, r1, total); break;
-        case 5: Accumulate<5>(xs, ds, H, W, C, r0, r1, total); break;
-        default: Accumulate<7>(xs, ds, H, W, C, r0, r1, total); break;
-      }
-      shared->done.fetch_add(1, std::memory_order_release);
+  std::vector<double>* tp = totals.data();
+  ParallelParts(pool, parts, [=](int64_t t) {
+    const int64_t r0 = rows * t / parts, r1 = rows * (t + 1) / parts;
+    double* total = tp[t].data();
+    switch (k) {
+      case 1: Accumulate<1>(xs, ds, H, W, C, r0, r1, total); break;
+      case 3: Accumulate<3>(xs, ds, H, W, C, r0, r1, total); break;
+      case 5: Accumulate<5>(xs, ds, H, W, C, r0, r1, total); break;
+      default: Accumulate<7>(xs, ds, H, W, C, r0, r1, total); break;
     }
-  };
-  for (int64_t t = 1; t < parts; ++t) pool.Schedule(decltype(work)(work));
-  work();
-  while (shared->done.load(std::memory_order_acquire) < parts) std::this_thread::yield();
+  });
   for (int64_t t = 1; t < parts; ++t) {
-    for (int64_t n = 0; n < k * k * C; ++n) shared->totals[0][n] += shared->totals[t][n];
+    for (int64_t n = 0; n < k * k * C; ++n) totals[0][n] += totals[t][n];
   }
-  const std::vector<double>& total = shared->totals[0];
+  const std::vector<double>& total = totals[0];
   float* out = dk->typed_data();
   for (int64_t n = 0; n < k * k * C; ++n) out[n] = static_cast<float>(total[n]);
   return ffi::Error::Success();
 }
+
+}  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(RangeformerDwconvDkernel, DwconvDkernel,
                               ffi::Ffi::Bind()
