@@ -30,6 +30,17 @@ def _rand(key, shape, dtype=jnp.float32):
     return jax.random.normal(jax.random.key(key), shape, dtype)
 
 
+def test_gelu_is_exact_and_its_derivative_matches_autodiff():
+    x = jnp.linspace(-8.0, 8.0, 1001)
+    np.testing.assert_allclose(L.gelu(x), jax.nn.gelu(x, approximate=False), atol=1e-7)
+    got = jax.vmap(jax.grad(L.gelu))(x)
+    want = jax.vmap(jax.grad(lambda t: jax.nn.gelu(t, approximate=False)))(x)
+    np.testing.assert_allclose(got, want, atol=2e-6)
+    assert float(jax.grad(L.gelu)(0.0)) == pytest.approx(0.5)  # Phi(0) + 0
+    xb = x.astype(jnp.bfloat16)
+    assert jax.grad(lambda t: jnp.sum(L.gelu(t)))(xb).dtype == jnp.bfloat16
+
+
 # --------------------------------------------------------------------------- conv primitives
 @pytest.mark.parametrize("k", [3, 5])
 def test_depthwise_conv_equals_lax_conv(k):
