@@ -12,7 +12,8 @@ Two convolutions are written without ``lax.conv`` because XLA's CPU convolution 
   (:func:`patchify_conv`).
 
 The overlap patch embedding's conv keeps XLA's convolution but gets a hand-written kernel
-gradient (:func:`overlap_conv`).
+gradient (:func:`overlap_conv`). On CPU the depthwise conv's kernel gradient is a C++ kernel
+(:mod:`rangeformer_jax.models.cpu_kernels`), with a pure-JAX row scan as its fallback.
 
 Both store their kernels in ``flax.linen.Conv`` layout, so :func:`reference_depthwise_conv` and
 :func:`reference_patchify_conv` (plain ``lax.conv_general_dilated``) compute the same function
@@ -157,7 +158,8 @@ CPU_DKERNEL_CHUNK = 2**18
 
 def _dwconv_dkernel_rows(xp: jax.Array, dy: jax.Array, k: int) -> jax.Array:
     """The kernel gradient [k, k, C] (float32) accumulated over chunks of rows under a scan
-    (the form for CPUs; on a GPU the scan would serialise small kernels).
+    (the CPU form where the C++ kernel cannot be built; on a GPU the scan would serialise
+    small kernels).
 
     XLA's CPU backend copies each shifted window out before its column reduction, so the
     k*k whole-array reductions cost 2-3x more than reducing cache-sized row chunks.
