@@ -57,11 +57,11 @@ int64_t NumParts(ffi::ThreadPool& pool, int64_t rows, int64_t work) {
   return std::max<int64_t>(1, std::min({threads, rows, work / kMinWorkPerPart}));
 }
 
-// One output row h and channels [c0, c0 + kLanes): adds the K*K sums over w into acc.
-// Rows of x outside the image point at `zero`.
+// One output row and channels [c0, c0 + kLanes): writes the K*K sums over w to
+// row[(i * K + j) * C + c0 ...]. Rows of x outside the image point at a zero row.
 template <int K>
 inline void RowBlock(const float* const* xrows, const float* drow, int64_t W, int64_t C,
-                     int64_t c0, Vec* acc) {
+                     int64_t c0, float* row) {
   constexpr int P = K / 2;
   Vec a[K * K];
   for (int n = 0; n < K * K; ++n) a[n] = Vec{};
@@ -83,50 +83,45 @@ inline void RowBlock(const float* const* xrows, const float* drow, int64_t W, in
       --w;
     }
   }
-  for (int n = 0; n < K * K; ++n) acc[n] = a[n];
+  for (int n = 0; n < K * K; ++n) Store(row + n * C + c0, a[n]);
 }
 
+// Adds the sums of rows [r0, r1) of the flattened (b, h) rows to total [K * K * C]: per row
+// in float, across rows in double.
 template <int K>
-void Accumulate(const float* xs, const float* ds, int64_t H, int64_t W, int64_t C,
-                       int64_t r0, int64_t r1, double* total) {
+void Accumulate(const float* xs, const float* ds, int64_t H, int64_t W, int64_t C, int64_t r0,
+                int64_t r1, double* total) {
   constexpr int P = K / 2;
-  std::vector<float> zero(W * C, 0.0f);
+  const std::vector<float> zero(W * C, 0.0f);
   std::vector<float> row(K * K * C);
-  Vec acc[K * K];
   for (int64_t r = r0; r < r1; ++r) {
-    {
-      const int64_t b = r / H, h = r % H;
-      const float* drow = ds + (b * H + h) * W * C;
-      const float* xrows[K];
-      for (int i = 0; i < K; ++i) {
-        const int64_t hh = h + i - P;
-        xrows[i] = (hh < 0 || hh >= H) ? zero.data() : xs + (b * H + hh) * W * C;
-      }
-      int64_t c0 = 0;
-      for (; c0 + kLanes <= C; c0 += kLanes) {
-        RowBlock<K>(xrows, drow, W, C, c0, acc);
-        for (int n = 0; n < K * K; ++n) Store(row.data() + n * C + c0, acc[n]);
-      }
-      for (; c0 < C; ++c0) {  // channel tail (C not a multiple of kLanes)
-        for (int n = 0; n < K * K; ++n) row[n * C + c0] = 0.0f;
-        for (int64_t w = 0; w < W; ++w) {
-          const float d = drow[w * C + c0];
-          for (int i = 0; i < K; ++i) {
-            for (int j = 0; j < K; ++j) {
-              const int64_t ww = w + j - P;
-              if (ww >= 0 && ww < W) row[(i * K + j) * C + c0] += xrows[i][ww * C + c0] * d;
-            }
+    const int64_t b = r / H, h = r % H;
+    const float* drow = ds + r * W * C;
+    const float* xrows[K];
+    for (int i = 0; i < K; ++i) {
+      const int64_t hh = h + i - P;
+      xrows[i] = (hh < 0 || hh >= H) ? zero.data() : xs + (b * H + hh) * W * C;
+    }
+    int64_t c0 = 0;
+    for (; c0 + kLanes <= C; c0 += kLanes) RowBlock<K>(xrows, drow, W, C, c0, row.data());
+    for (; c0 < C; ++c0) {  // channel tail (C not a multiple of kLanes)
+      for (int n = 0; n < K * K; ++n) row[n * C + c0] = 0.0f;
+      for (int64_t w = 0; w < W; ++w) {
+        const float d = drow[w * C + c0];
+        for (int i = 0; i < K; ++i) {
+          for (int j = 0; j < K; ++j) {
+            const int64_t ww = w + j - P;
+            if (ww >= 0 && ww < W) row[(i * K + j) * C + c0] += xrows[i][ww * C + c0] * d;
           }
         }
       }
-      for (int64_t n = 0; n < K * K * C; ++n) total[n] += row[n];
     }
+    for (int64_t n = 0; n < K * K * C; ++n) total[n] += row[n];
   }
 }
 
 ffi::Error DwconvDkernel(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x,
-                                ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dk,
-                                int64_t k) {
+                         ffi::Buffer<ffi::F32> dy, ffi::ResultBuffer<ffi::F32> dk, int64_t k) {
   auto xd = x.dimensions();
   auto dd = dy.dimensions();
   if (xd.size() != 4 || dd.size() != 4) {
@@ -165,9 +160,8 @@ ffi::Error DwconvDkernel(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x,
   for (int64_t t = 1; t < parts; ++t) {
     for (int64_t n = 0; n < k * k * C; ++n) totals[0][n] += totals[t][n];
   }
-  const std::vector<double>& total = totals[0];
   float* out = dk->typed_data();
-  for (int64_t n = 0; n < k * k * C; ++n) out[n] = static_cast<float>(total[n]);
+  for (int64_t n = 0; n < k * k * C; ++n) out[n] = static_cast<float>(totals[0][n]);
   return ffi::Error::Success();
 }
 
