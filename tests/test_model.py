@@ -86,6 +86,16 @@ def test_cpu_kernels_build_where_a_compiler_exists():
     assert cpu_kernels.available(), cpu_kernels.why_unavailable()
 
 
+def test_cpu_kernels_not_built_on_gpu_hosts(monkeypatch, recwarn):
+    # The CPU branch of platform_dependent is traced on GPU hosts as well: no build there.
+    monkeypatch.setattr(cpu_kernels, "_state", {})
+    monkeypatch.setattr(cpu_kernels, "_build", lambda: pytest.fail("must not build"))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert not cpu_kernels.available()
+    assert "gpu" in cpu_kernels.why_unavailable()
+    assert not [w for w in recwarn if "CPU kernels" in str(w.message)]
+
+
 def test_cpu_dkernel_split_over_threads_equals_rows():
     # Large enough (9.4M multiply-adds) to be split into parts on the intra-op threads.
     if not cpu_kernels.available():

@@ -122,6 +122,10 @@ def available() -> bool:
         ok = False
         if os.environ.get(ENV_DISABLE, "1").strip().lower() in ("0", "false", "no", "off"):
             _state["why"] = f"disabled by {ENV_DISABLE}"
+        elif jax.default_backend() != "cpu":
+            # `platform_dependent` traces the CPU branch on GPU hosts too: no build (nor a
+            # warning) there; a CPU lowering from such a host gets the pure-JAX form.
+            _state["why"] = f"default backend is {jax.default_backend()}, not the CPU"
         else:
             try:
                 lib = ctypes.cdll.LoadLibrary(str(_build()))
