@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rangeformer_jax import export, train
-from rangeformer_jax.models import rangeformer
+from rangeformer_jax.models import cpu_kernels, rangeformer
 
 SHAPE = (2, 16, 32, 6)
 
@@ -28,7 +28,8 @@ def test_export_round_trip_matches_the_original(tmp_path):
     )
     fn = export.load_exported(path)  # only jax.export from here on
     # traced with the pure-JAX forms: no custom call that needs this package's CPU kernels
-    assert "@rangeformer_" not in fn.exported.mlir_module()
+    module = fn.exported.mlir_module()
+    assert not [t for t in cpu_kernels.TARGETS if t in module]
     got = fn(images)["logits"]
     assert got.shape == (2, 16, 32, 20)
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-4, atol=1e-5)

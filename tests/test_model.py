@@ -116,9 +116,9 @@ def test_depthwise_conv_kernel_gradient_form_follows_the_lowering_platform():
     g = jax.jit(jax.grad(lambda k_: jnp.sum(L.depthwise_conv(x, k_) ** 2)))
     cpu = g.trace(kernel).lower(lowering_platforms=("cpu",)).as_text()
     cuda = g.trace(kernel).lower(lowering_platforms=("cuda",)).as_text()
-    cpu_form = "rangeformer_dwconv_dkernel" if cpu_kernels.available() else "stablehlo.while"
+    cpu_form = cpu_kernels.DKERNEL_TARGET if cpu_kernels.available() else "stablehlo.while"
     assert cpu_form in cpu
-    assert "stablehlo.while" not in cuda and "rangeformer_" not in cuda
+    assert "stablehlo.while" not in cuda and cpu_kernels.DKERNEL_TARGET not in cuda
 
 
 def test_attention_form_follows_the_lowering_platform():

@@ -34,10 +34,10 @@ import jax.numpy as jnp
 import numpy as np
 
 _SOURCE = Path(__file__).with_name("kernels") / "depthwise_conv.cc"
+DKERNEL_TARGET = "rangeformer_dwconv_dkernel"
+DKERNEL_SIZES = (1, 3, 5, 7)  # kernel sizes the C++ kernel is instantiated for
 # FFI target name -> handler symbol in the library.
-TARGETS = {
-    "rangeformer_dwconv_dkernel": "RangeformerDwconvDkernel",
-}
+TARGETS = {DKERNEL_TARGET: "RangeformerDwconvDkernel"}
 ENV_DISABLE = "RANGEFORMER_JAX_CPU_KERNELS"
 
 _lock = threading.Lock()
@@ -156,12 +156,12 @@ def dwconv_dkernel(x: jax.Array, dy: jax.Array, k: int) -> jax.Array:
     """``dkernel[i, j, c] = sum_{b,h,w} x[b, h+i-k//2, w+j-k//2, c] * dy[b, h, w, c]``.
 
     x, dy: ``[B, H, W, C]`` (computed in float32); returns ``[k, k, C]`` float32, k in
-    {1, 3, 5, 7}. CPU only; call :func:`available` first.
+    :data:`DKERNEL_SIZES`. CPU only; call :func:`available` first.
     """
     if x.shape != dy.shape or x.ndim != 4:
         raise ValueError(f"dwconv_dkernel: x {x.shape} and dy {dy.shape} must be equal rank-4")
     call = jax.ffi.ffi_call(
-        "rangeformer_dwconv_dkernel",
+        DKERNEL_TARGET,
         jax.ShapeDtypeStruct((k, k, x.shape[-1]), jnp.float32),
         vmap_method="sequential",
     )

@@ -120,19 +120,19 @@ def _dwconv_bwd(res, dy):
     dk = jax.lax.platform_dependent(
         x,
         dy,
-        cpu=lambda a, b: _dwconv_dkernel_cpu(a, b, k),
+        cpu=lambda a, b: _dwconv_dkernel_cpu(a, b, k, pad),
         default=lambda a, b: _dwconv_dkernel_sums(jnp.pad(a, pad), b),
     )
     return dx, dk.astype(kernel.dtype)
 
 
-def _dwconv_dkernel_cpu(x: jax.Array, dy: jax.Array, k: int) -> jax.Array:
+def _dwconv_dkernel_cpu(x: jax.Array, dy: jax.Array, k: int, pad) -> jax.Array:
     """The kernel gradient on CPU: the C++ kernel (:mod:`cpu_kernels`, one pass over x and
-    dy on the intra-op threads, 3x faster) where it could be built, else the row scan."""
-    if k in (1, 3, 5, 7) and cpu_kernels.available():
+    dy on the intra-op threads, 3x faster) where it could be built, else the row scan of
+    ``jnp.pad(x, pad)``."""
+    if k in cpu_kernels.DKERNEL_SIZES and cpu_kernels.available():
         return cpu_kernels.dwconv_dkernel(x, dy, k)
-    p = k // 2
-    return _dwconv_dkernel_rows(jnp.pad(x, ((0, 0), (p, p), (p, p), (0, 0))), dy, k)
+    return _dwconv_dkernel_rows(jnp.pad(x, pad), dy, k)
 
 
 def _dwconv_dkernel_sums(xp: jax.Array, dy: jax.Array) -> jax.Array:
