@@ -33,7 +33,9 @@ here: its bound uses the H100 compile's flops and bytes with the A100's peaks.
 
 Compiles are slow (the base model at 64x2048: minutes each on two CPU cores), so the jobs
 run in priority order and none starts after ``--budget-s``; what did not run is listed.
-Each result is also appended to ``benchmarks/out/aot/results.jsonl``.
+Each result is also appended to ``benchmarks/aot_results.jsonl`` (kept in the repository:
+a compile costs minutes to an hour, so the table is rebuilt from every result recorded so
+far with ``--from-results benchmarks/aot_results.jsonl``).
 """
 
 from __future__ import annotations
@@ -121,6 +123,7 @@ PAPER_MS_PER_SCAN = {"full": 37.0, "STR": 32.0}  # paper: inference per scan on 
 # Custom calls that run on the host CPU only; none may appear in a TPU or GPU program.
 CPU_ONLY_CALLS = re.compile(r"rangeformer_|cpu_callback|xla_python_cpu|host_callback")
 OUT = common.OUT_DIR / "aot"
+RESULTS = common.REPO / "benchmarks" / "aot_results.jsonl"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -567,7 +570,7 @@ def parse(argv):
         "--from-results",
         metavar="JSONL",
         help="compile nothing: report the latest recorded result of every job of the plan "
-        "from this file (benchmarks/out/aot/results.jsonl)",
+        "from this file (benchmarks/aot_results.jsonl)",
     )
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -598,7 +601,7 @@ def execute(jobs, pythons, a) -> tuple[list[dict], list[Job]]:
             return
         r = run_job(job, pythons[job.target], a.timeout_s)
         results.append(r)
-        with open(OUT / "results.jsonl", "a") as f:
+        with open(RESULTS, "a") as f:
             f.write(json.dumps({**r, "when": time.strftime("%Y-%m-%d %H:%M")}) + "\n")
         print(f"  [{job.key()}] " + (r.get("error") or f"{r['compile_s']:.0f} s"), flush=True)
 

@@ -41,9 +41,10 @@ from rangeformer_jax.models import rangeformer
 
 
 def compute_dtype() -> str:
-    """float32 on CPU (XLA's CPU backend upcasts bfloat16 arithmetic: slower, not faster),
+    """The CPU configs' cpu_auto on CPU (float32, with bfloat16 matmul operands where the CPU has
+    bfloat16 dot instructions; XLA's CPU backend upcasts full bfloat16 arithmetic),
     the configs' bfloat16 on an accelerator."""
-    return "float32" if jax.default_backend() == "cpu" else "bfloat16"
+    return "cpu_auto" if jax.default_backend() == "cpu" else "bfloat16"
 
 
 def latency(variant: str, scans, width: int, repeats: int) -> dict:

@@ -9,6 +9,11 @@ Measured in one run:
     ``_forward_flops``), achieved FLOP/s, and that as a fraction of a large float32 matmul's
     FLOP/s measured in the same run (the higher of the first reading and one taken just
     before the size's timings: "mm ref");
+  * the same forward and forward+backward under the ``bfloat16_matmul`` compute policy
+    (models/options.py: bf16 matmul operands, float32 accumulation and everything else)
+    against ours in float32 and the peer under ``torch.autocast("cpu", bfloat16)`` and in
+    float32, at every size (the float32 times are the first table's, same run); with the
+    host's bf16 x bf16 -> f32 matmul rate and whether its CPU has bf16 dot instructions;
   * train-step memory from the compiled step's ``memory_analysis()`` (temp = activations and
     workspace; batch 1, so this is the per-sample figure plus a small fixed workspace) for
     64x2048 vs 64x384, remat on/off, float32/bfloat16.
@@ -45,6 +50,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="CPU threads (both)")
     ap.add_argument("--no-torch", action="store_true", help="skip the PyTorch peer")
     ap.add_argument("--no-memory", action="store_true", help="skip the memory analysis")
+    ap.add_argument("--no-policy", action="store_true", help="skip the bfloat16_matmul rows")
     ap.add_argument("--memory-only", action="store_true", help="only the memory analysis")
     ap.add_argument("--classes", type=int, default=20)
     args = ap.parse_args(argv)
@@ -60,24 +66,29 @@ def _forward_flops(fn, *args) -> float:
     return float(ca.get("flops", float("nan")))
 
 
-def matmul_rate_fn():
-    """A function returning the FLOP/s of a float32 MATMUL_N^3 matmul, measured now."""
+def matmul_rate_fn(operand_dtype=None):
+    """A function returning the FLOP/s of a MATMUL_N^3 matmul, measured now: float32, or
+    with `operand_dtype` operands accumulated in float32 (the bfloat16_matmul policy's)."""
     import jax
+    import jax.numpy as jnp
 
     a = jax.random.normal(jax.random.key(0), (MATMUL_N, MATMUL_N))
-    mm = jax.jit(lambda a: a @ a)
+    if operand_dtype is not None:
+        a = a.astype(operand_dtype)
+    mm = jax.jit(lambda a: jnp.matmul(a, a, preferred_element_type=jnp.float32))
     return lambda: 2 * MATMUL_N**3 / common.timed(lambda: mm(a).block_until_ready(), 5).wall
 
 
-def build_ours(num_classes: int) -> dict:
-    """Our `base` model, its variables and the jitted functions that are timed / counted."""
+def build_ours(num_classes: int, dtype: str = "float32") -> dict:
+    """Our `base` model under compute policy `dtype`, its variables and the jitted
+    functions that are timed / counted."""
     import jax
     import jax.numpy as jnp
 
     from rangeformer_jax.models.rangeformer import RangeFormer, get_model
 
     # HF's LayerNorm eps is torch's 1e-5; use it so that both compute the same function.
-    model = get_model("base", num_classes, block_epsilon=1e-5)
+    model = get_model("base", num_classes, dtype=dtype, block_epsilon=1e-5)
     rng = {"params": jax.random.key(0), "dropout": jax.random.key(1)}
     variables = jax.jit(lambda x: model.init(rng, x, train=False))(jnp.zeros((1, 16, 64, 6)))
     features = lambda m: lambda v, e: m.apply(v, e, method=RangeFormer.forward_features)["logits"]
@@ -116,40 +127,69 @@ class HFPeer:
             f" (torch {torch.__version__}, threads {torch.get_num_threads()})"
         )
 
-    def times(self, e: np.ndarray, reps: int) -> tuple[float, float]:
-        """(forward s, forward+backward s) on the NHWC input `e`."""
+    def bf16_matmul_share(self) -> float:
+        """torch's bfloat16 matmul rate over its float32 one on this CPU (512^3, best of 3):
+        without bf16 dot instructions its CPU kernels fall back to scalar code."""
+        torch = self.torch
+        a = torch.randn(512, 512)
+        rate = {}
+        for dt in (torch.float32, torch.bfloat16):
+            b = a.to(dt)
+            rate[dt] = 1 / common.timed(lambda b=b: b @ b, 3).wall
+        return rate[torch.bfloat16] / rate[torch.float32]
+
+    def times(self, e: np.ndarray, reps: int, autocast: bool = False) -> tuple[float, float]:
+        """(forward s, forward+backward s) on the NHWC input `e`, in float32 or under
+        ``torch.autocast("cpu", torch.bfloat16)`` (PyTorch's CPU mixed precision)."""
         torch, hf = self.torch, self.model
         xt = torch.from_numpy(np.asarray(e).transpose(0, 3, 1, 2).copy())
+        mixed = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast)
 
         def torch_fwd():
-            with torch.no_grad():
+            with torch.no_grad(), mixed():
                 return hf(pixel_values=xt).logits
 
         def torch_fb():
             hf.zero_grad(set_to_none=True)
-            (hf(pixel_values=xt).logits ** 2).mean().backward()
+            with mixed():
+                loss = (hf(pixel_values=xt).logits.float() ** 2).mean()
+            loss.backward()
 
         return common.timed(torch_fwd, reps).wall, common.timed(torch_fb, reps).wall
 
 
-def speed_row(ours: dict, hf: HFPeer | None, size, reps: int, peak: float, rate_fn) -> tuple:
-    """Time one size; print its row; (HF/ours forward, share of the matmul rate, HF/ours
-    forward+backward). The host's speed drifts within minutes, so the matmul rate is
-    measured again just before the size's timings and the higher of that and the first
-    reading `peak` is the row's reference (the conservative choice for our share)."""
+def embedding(size):
+    """The batch-1 [1, H, W, 128] input every timing of `size` uses."""
     import jax
 
-    h, w = size
+    return jax.random.normal(jax.random.key(1), (1, *size, 128))
+
+
+def our_times(ours: dict, e, reps: int) -> tuple[float, float]:
+    """(forward s, forward+backward s) of our compiled functions on `e`."""
+    import jax
+
     v = ours["variables"]
-    e = jax.random.normal(jax.random.key(1), (1, h, w, 128))
     compiled = ours["fwd"].lower(v, e).compile()
-    flops = _forward_flops(ours["count_fwd"], v, e)
-    ref = max(peak, rate_fn())
     t_f = common.timed(lambda: compiled(v, e).block_until_ready(), reps).wall
     g = ours["fwd_bwd"].lower(v["params"], v["batch_stats"], e).compile()
     t_fb = common.timed(
         lambda: jax.block_until_ready(g(v["params"], v["batch_stats"], e)), reps
     ).wall
+    return t_f, t_fb
+
+
+def speed_row(ours: dict, hf: HFPeer | None, size, reps: int, peak: float, rate_fn) -> dict:
+    """Time one size; print its row; the times (ours, HF: forward, forward+backward) and
+    the share of the matmul rate. The host's speed drifts within minutes, so the matmul
+    rate is measured again just before the size's timings and the higher of that and the
+    first reading `peak` is the row's reference (the conservative choice for our share)."""
+    h, w = size
+    v = ours["variables"]
+    e = embedding(size)
+    flops = _forward_flops(ours["count_fwd"], v, e)
+    ref = max(peak, rate_fn())
+    t_f, t_fb = our_times(ours, e, reps)
     hf_f, hf_fb = hf.times(e, reps) if hf is not None else (float("nan"), float("nan"))
     rate = flops / t_f
     print(
@@ -157,24 +197,89 @@ def speed_row(ours: dict, hf: HFPeer | None, size, reps: int, peak: float, rate_
         f"{t_fb * 1e3:7.0f}ms {hf_fb * 1e3:6.0f}ms {hf_fb / t_fb:6.2f}x | "
         f"{flops / 1e9:6.1f} {rate / 1e9:8.1f} {ref / 1e9:7.1f} {rate / ref:5.0%}"
     )
-    return hf_f / t_f, rate / ref, hf_fb / t_fb
+    return {"ours": (t_f, t_fb), "hf": (hf_f, hf_fb), "share": rate / ref}
 
 
-def speed_table(ours: dict, hf: HFPeer | None, sizes, reps: int, peak: float, rate_fn) -> None:
-    """The time table and its targets."""
+def speed_table(ours: dict, hf: HFPeer | None, sizes, reps: int, peak: float, rate_fn) -> dict:
+    """The time table and its targets; {size: speed_row's times}."""
     print("\n== time, batch 1 (ours: encoder + semantic head on the 128-ch embedding) ==")
     print(
         f"{'size':>8} | {'fwd ours':>9} {'fwd HF':>8} {'HF/ours':>7} | {'f+b ours':>9} "
         f"{'f+b HF':>8} {'HF/ours':>7} | {'GFLOP':>6} {'GFLOP/s':>8} {'mm ref':>7} {'of mm':>6}"
     )
-    speed = [speed_row(ours, hf, size, reps, peak, rate_fn) for size in sizes]
-    if not speed:
-        return
-    f_min, r_min, fb_min = (min(x[i] for x in speed) for i in range(3))
+    rows = {size: speed_row(ours, hf, size, reps, peak, rate_fn) for size in sizes}
+    if not rows:
+        return rows
+    f_min = min(r["hf"][0] / r["ours"][0] for r in rows.values())
+    fb_min = min(r["hf"][1] / r["ours"][1] for r in rows.values())
+    r_min = min(r["share"] for r in rows.values())
     v = common.verdict
     print(f"target: forward >= 2x the peer at every size: {v(f_min >= 2)} (lowest {f_min:.2f}x)")
     print(f"target: forward >= 70% of the matmul rate: {v(r_min >= 0.7)} (lowest {r_min:.0%})")
     print(f"target: forward+backward >= the peer: {v(fb_min >= 1)} (lowest {fb_min:.2f}x)")
+    return rows
+
+
+def policy_table(num_classes: int, hf: HFPeer | None, rows: dict, reps: int, peak: float):
+    """Ours under bfloat16_matmul against ours in float32 and the peer under bf16 autocast
+    and in float32 (the float32 times: `rows`, the first table's), and the targets."""
+    import jax.numpy as jnp
+
+    from rangeformer_jax.models import options
+
+    bf16_rate = matmul_rate_fn(jnp.bfloat16)()
+    print("\n== bfloat16_matmul policy (bf16 operands, f32 accumulation), batch 1 ==")
+    print(
+        f"bf16 x bf16 -> f32 matmul {MATMUL_N}^3: {bf16_rate / 1e9:.1f} GFLOP/s "
+        f"({bf16_rate / peak:.2f}x float32); bf16 dot instructions "
+        f"({'/'.join(sorted(options.BF16_DOT_FLAGS))}) in /proc/cpuinfo: "
+        f"{'yes' if options.cpu_has_bf16_dot() else 'no'}; cpu_auto = "
+        f"{options.resolve_policy('cpu_auto')}"
+    )
+    ours = build_ours(num_classes, "bfloat16_matmul")
+    torch_share = hf.bf16_matmul_share() if hf is not None else float("nan")
+    # Below this share a full autocast forward takes minutes: not timed (reported so).
+    autocast_ok = torch_share >= 0.25
+    if hf is not None:
+        print(
+            f"torch bf16 matmul 512^3: {torch_share:.3f}x its float32 rate"
+            + ("" if autocast_ok else "; the peer's autocast rows are not timed on this CPU")
+        )
+    print(
+        f"{'size':>8} | {'mixed':>7} {'f32':>7} {'f32/mx':>6} {'HF ac':>7} {'ac/mx':>6} "
+        f"{'HF f32':>7} {'HF/mx':>6} (forward) | {'mixed':>7} {'f32':>7} {'f32/mx':>6} "
+        f"{'HF ac':>7} {'ac/mx':>6} {'HF f32':>7} {'HF/mx':>6} (forward+backward)"
+    )
+    ratios = []
+    for size, row in rows.items():
+        e = embedding(size)
+        mixed = our_times(ours, e, reps)
+        ac = hf.times(e, reps, autocast=True) if autocast_ok else (float("nan"),) * 2
+        ms = lambda t: "      -" if np.isnan(t) else f"{t * 1e3:5.0f}ms"
+        x = lambda r: "     -" if np.isnan(r) else f"{r:5.2f}x"
+        cells = []
+        for i in (0, 1):
+            f32, hf32 = row["ours"][i], row["hf"][i]
+            cells.append(
+                f"{ms(mixed[i])} {ms(f32)} {x(f32 / mixed[i])} {ms(ac[i])} {x(ac[i] / mixed[i])} "
+                f"{ms(hf32)} {x(hf32 / mixed[i])}"
+            )
+        print(f"{size[0]}x{size[1]:<5} | {cells[0]} | {cells[1]}")
+        ratios.append((row["ours"][0] / mixed[0], ac[0] / mixed[0], row["ours"][1] / mixed[1]))
+    if not ratios:
+        return
+    low = [min(r[i] for r in ratios) for i in range(3)]
+    if not autocast_ok:
+        low[1] = float("nan")
+    for what, x, want in (
+        ("forward >= 1.3x ours in float32 at every size", low[0], 1.3),
+        ("forward >= 1.5x the peer's bf16 autocast at every size", low[1], 1.5),
+        ("forward+backward >= 1.3x ours in float32", low[2], 1.3),
+    ):
+        if np.isnan(x):
+            print(f"target: {what}: not measured (see above)")
+        else:
+            print(f"target: {what}: {common.verdict(x >= want)} (lowest {x:.2f}x)")
 
 
 def make_step(m, tx):
@@ -287,7 +392,9 @@ def main(argv=None) -> None:
     ours = build_ours(K)
     print(f"params: ours {count_params(ours['variables']['params']):,} (base, {K} classes)")
     hf = None if (args.no_torch or args.memory_only) else HFPeer(K, args.threads)
-    speed_table(ours, hf, [] if args.memory_only else sizes, reps, peak, rate_fn)
+    rows = speed_table(ours, hf, [] if args.memory_only else sizes, reps, peak, rate_fn)
+    if not args.no_policy:
+        policy_table(K, hf, rows, reps, peak)
     if not args.no_memory:
         memory_targets(step_memory(ours["variables"], K))
 

@@ -116,12 +116,28 @@ BENCHES = (
         "Ours: encoder + semantic head of `base` on a 128-channel input, jitted; peer: Hugging "
         "Face `SegformerForSemanticSegmentation` with the same configuration, torch CPU, same "
         "threads. Targets: forward >= 2x the peer and >= 70% of the float32 matmul rate; "
-        "forward+backward >= the peer; STR step memory <= 25% of full width. Memory comes from "
+        "forward+backward >= the peer; STR step memory <= 25% of full width. Then ours under the "
+        "`bfloat16_matmul` policy (bf16 matmul operands, f32 accumulation) against ours in float32 "
+        'and the peer under `torch.autocast("cpu", bfloat16)` and in float32, same run; targets: '
+        "forward >= 1.3x our float32 and >= 1.5x the peer's autocast at every size, "
+        "forward+backward >= 1.3x our float32. Memory comes from "
         "XLA's analysis of the step compiled for the device present (on CPU, bf16 compute is "
         "upcast to f32 and remat saves nothing, so its figures overstate a GPU's; the GPU "
         "figures are in the gpu_memory section).",
         "Paper: 24.3M parameters.",
         backend="cpu",  # the peer runs on torch's CPU; on a GPU see device_check
+    ),
+    Bench(
+        "precision",
+        "bfloat16 matmul operands against float32: training runs and real-scan logits",
+        (),
+        (),
+        "The demo trained twice from the same seed and steps, `model.dtype` float32 and "
+        "`bfloat16_matmul`: wall time and final validation mIoU; then the float32-trained "
+        "model's logits on the real sample scans under both policies (the Predictor's `dtype` "
+        "option). Targets: logits within 2e-2 relative, mIoU within 1 point, the demo's wall "
+        "time down by >= 25% (on a CPU with bf16 dot instructions).",
+        backend="cpu",
     ),
     Bench(
         "gpu_memory",

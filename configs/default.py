@@ -52,10 +52,12 @@ def shared_data(name: str) -> str:
 
 def cpu_scale(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     """A run sized for a CPU: float32 without remat (XLA's CPU backend upcasts bfloat16
-    arithmetic, and remat only costs time there), data in the main process, and the loss
+    arithmetic, and remat only costs time there) with bfloat16 matmul operands where the CPU
+    has bfloat16 dot instructions (model.dtype "cpu_auto", rangeformer_jax/models/options.py),
+    data in the main process, and the loss
     without the terms that cost most on a CPU for little gain in a short run (the
     boundary loss's max-pool gradients and dice; the Lovász sort on the main head only)."""
-    c.model.dtype = "float32"
+    c.model.dtype = "cpu_auto"
     c.model.remat = False
     c.data.num_workers = 0
     c.loss.dice_weight = 0.0

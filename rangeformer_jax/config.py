@@ -193,6 +193,9 @@ def inference_config() -> ml_collections.ConfigDict:
     c.tta_jitter_clip = 0.3
     c.votes_per_batch = 1  # TTA votes stacked in one forward call (batch = V * this)
     c.point_bucket = 16384  # per-point arrays are padded to a multiple of this
+    # Compute-dtype policy of the forward (models/options.py: float32, bfloat16,
+    # bfloat16_matmul, cpu_auto); None = model.dtype, as trained.
+    c.dtype = config_dict.placeholder(str)
     return c
 
 

@@ -61,6 +61,7 @@ from rangeformer_jax import config as config_lib
 from rangeformer_jax import postprocess as pp
 from rangeformer_jax.data import datasets, pipeline, semantic_kitti
 from rangeformer_jax.data.labels import IGNORE_ID
+from rangeformer_jax.models import options as model_options
 
 log = logging.getLogger("rangeformer_jax")
 
@@ -85,6 +86,7 @@ class Options:
     tta_jitter_clip: float
     votes_per_batch: int
     point_bucket: int
+    dtype: str | None = None  # compute-dtype policy of the forward; None = model.dtype
     tta_transforms: tuple | None = None  # explicit [(mat 3x3, shift 3)] list (tests)
 
     def settings(self) -> dict:
@@ -118,6 +120,8 @@ def resolve_options(config, overrides: Mapping[str, Any] | None = None) -> Optio
 def _check_options(o: Options, width: int) -> None:
     if o.postprocess not in POSTPROCESS:
         raise ValueError(f"postprocess={o.postprocess!r}: choose one of {POSTPROCESS}")
+    if o.dtype is not None:
+        model_options.resolve_policy(o.dtype)
     for name in ("num_sub", "str_views", "tta_votes", "votes_per_batch", "point_bucket"):
         v = getattr(o, name)
         if not (isinstance(v, (int, np.integer)) and v >= 1):
@@ -230,7 +234,7 @@ class Predictor:
             )
         self.panoptic = bool(config.model.get("panoptic", False))
         self.defaults = resolve_options(config, options)
-        self._forward = models.make_forward(model)
+        self._forwards: dict = {}
         self._data_configs: dict = {}
         self.last_timing: dict[str, float] = {}
         self.step: int | None = None
@@ -281,16 +285,30 @@ class Predictor:
             out.append(pipeline.eval_record(pts, gt[0], data, gt[1], **kw))
         return out
 
-    def forward(self, images: np.ndarray, batch: int) -> dict[str, np.ndarray]:
+    def forward_fn(self, dtype: str | None = None):
+        """The jitted forward of the model under compute-dtype policy `dtype` (a name of
+        models/options.py; None: the model's own), built once per policy."""
+        policy = model_options.resolve_policy(dtype) if dtype is not None else None
+        if policy not in self._forwards:
+            model = self.model
+            if policy is not None:
+                compute, operands = model_options.POLICIES[policy]
+                model = model.clone(dtype=compute, matmul_dtype=operands)
+            self._forwards[policy] = models.make_forward(model)
+        return self._forwards[policy]
+
+    def forward(self, images: np.ndarray, batch: int, dtype: str | None = None) -> dict:
         """Model outputs of images [M,H,W',6], run in chunks of exactly `batch` images (the
-        last one zero-padded) so that every call has the same shape."""
+        last one zero-padded) so that every call has the same shape; `dtype` as in
+        :meth:`forward_fn`."""
+        forward = self.forward_fn(dtype)
         m = images.shape[0]
         chunks: dict[str, list] = {}
         for lo in range(0, m, batch):
             x = images[lo : lo + batch]
             if x.shape[0] < batch:
                 x = np.concatenate([x, np.zeros((batch - x.shape[0],) + x.shape[1:], x.dtype)])
-            out = self._forward(self.params, self.batch_stats, x)
+            out = forward(self.params, self.batch_stats, x)
             for k in ("logits", "heatmap", "offset"):
                 if k in out:
                     chunks.setdefault(k, []).append(out[k])
@@ -354,7 +372,7 @@ class Predictor:
         t1 = time.perf_counter()
         v = records[0].num_views
         images = np.concatenate([r.range_image for r in records])
-        outputs = self.forward(images, v * min(opts.votes_per_batch, len(records)))
+        outputs = self.forward(images, v * min(opts.votes_per_batch, len(records)), opts.dtype)
         t2 = time.perf_counter()
         logits = np.asarray(outputs["logits"], np.float32).copy()
         logits[..., IGNORE_ID] = -np.inf  # never predict the ignore class

@@ -87,7 +87,7 @@ def test_predictor_from_workdir(trained, predictor, scan):
         lab = predictor(pts)
         assert lab.shape == (n,) and lab.dtype == np.int32
         assert lab.min() >= 1 and lab.max() < C  # the ignore class is never predicted
-    assert predictor._forward._cache_size() == 1  # one compiled shape for every N
+    assert predictor.forward_fn()._cache_size() == 1  # one compiled shape for every N
     assert inference.Predictor.from_workdir(workdir, step="latest").step == 2
     assert inference.Predictor.from_workdir(workdir, step=1).step == 1
     with pytest.raises(ValueError, match="step"):
@@ -96,6 +96,24 @@ def test_predictor_from_workdir(trained, predictor, scan):
         predictor(scan, postprocess="crf")
     with pytest.raises(ValueError, match="points"):
         predictor(scan[:, :3])
+
+
+def test_predictor_dtype_option_runs_the_bfloat16_matmul_forward(predictor, scan):
+    # The option rebuilds the same weights under the policy: labels of (almost) every
+    # point agree with the float32 forward, the logits within bf16 rounding, and the policy
+    # is part of the recorded settings.
+    f32 = predictor(scan)
+    mixed = predictor(scan, dtype="bfloat16_matmul")
+    assert np.mean(f32 == mixed) > 0.97
+    rec = predictor.rasterize(scan, predictor.options())[0]
+    images = np.asarray(rec.range_image)
+    a = predictor.forward(images, images.shape[0])["logits"]
+    b = predictor.forward(images, images.shape[0], "bfloat16_matmul")["logits"]
+    assert 0 < np.max(np.abs(a - b)) < 2e-2 * np.max(np.abs(a))
+    assert predictor.options(dtype="bfloat16_matmul").settings()["dtype"] == "bfloat16_matmul"
+    assert set(predictor._forwards) == {None, "bfloat16_matmul"}
+    with pytest.raises(ValueError, match="unknown dtype 'bf16'"):
+        predictor(scan, dtype="bf16")
 
 
 def _leaves(tree):

@@ -20,7 +20,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from rangeformer_jax.models import cenet, fidnet, rangeformer
+from rangeformer_jax.models import cenet, fidnet, options, rangeformer
 
 # The networks' total downsampling (defined once, in the network's own file).
 STRIDE = rangeformer.STRIDE
@@ -55,6 +55,10 @@ def check_model_config(model_config: Mapping[str, Any]) -> None:
     name = cfg.get("name", "rangeformer")
     if name not in NETWORKS:
         raise ValueError(f"config.model.name={name!r}: choose from {NETWORKS}")
+    try:
+        options.resolve_policy(str(cfg.get("dtype", "float32")))
+    except ValueError as e:
+        raise ValueError(f"config.model.dtype: {e}") from None
     variants = _MODULES[name].VARIANTS
     if cfg.get("variant") not in variants:
         choices = sorted(variants)

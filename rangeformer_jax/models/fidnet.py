@@ -57,6 +57,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rangeformer_jax.models.numerics import operand_conv
 from rangeformer_jax.models.options import check_build_args
 
 Dtype = Any
@@ -150,6 +151,7 @@ class ConvBNAct(nn.Module):
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
@@ -162,6 +164,7 @@ class ConvBNAct(nn.Module):
             use_bias=False,
             dtype=self.dtype,
             param_dtype=self.param_dtype,
+            conv_general_dilated=operand_conv(self.matmul_dtype),
             name="conv",
         )(x)
         x = nn.BatchNorm(
@@ -188,6 +191,7 @@ class BasicBlock(nn.Module):
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
@@ -198,7 +202,7 @@ class BasicBlock(nn.Module):
             p = k // 2
             return nn.Conv(
                 features, (k, k), (stride, stride), ((p, p), (p, p)), use_bias=False,
-                name=name, **kw,
+                conv_general_dilated=operand_conv(self.matmul_dtype), name=name, **kw,
             )  # fmt: skip
 
         def bn(name):
@@ -226,6 +230,7 @@ class ResNetStage(nn.Module):
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
@@ -239,6 +244,7 @@ class ResNetStage(nn.Module):
                 self.axis_name,
                 self.dtype,
                 self.param_dtype,
+                self.matmul_dtype,
                 name=f"block_{j}",
             )(x, train)
         return x
@@ -268,6 +274,7 @@ class FIDNet(nn.Module):
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False, with_aux: bool = False):
@@ -275,7 +282,12 @@ class FIDNet(nn.Module):
         if x.ndim != 4 or x.shape[-1] != self.in_channels:
             raise ValueError(f"{name}: x must be [B, H, W, {self.in_channels}], got {x.shape}")
         act = activation_name(self.activation)
-        kw = dict(axis_name=self.axis_name, dtype=self.dtype, param_dtype=self.param_dtype)
+        kw = dict(
+            axis_name=self.axis_name,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            matmul_dtype=self.matmul_dtype,
+        )
         if self.peer_input:
             x = x[..., list(PEER_CHANNELS)]
         x = x.astype(self.dtype)
@@ -292,7 +304,12 @@ class FIDNet(nn.Module):
         for i, f in enumerate(self.head_features):
             y = ConvBNAct(f, self.head_kernel, activation=act, name=f"conv_{i + 1}", **kw)(y, train)
         head = lambda n: nn.Conv(
-            self.num_classes, (1, 1), dtype=self.dtype, param_dtype=self.param_dtype, name=n
+            self.num_classes,
+            (1, 1),
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            conv_general_dilated=operand_conv(self.matmul_dtype),
+            name=n,
         )
         logits = head("semantic_output")(y).astype(jnp.float32)
         aux: tuple = ()
@@ -308,8 +325,10 @@ class FIDNet(nn.Module):
 def build_network(cls, variants, variant: str, num_classes: int, dtype="float32", **overrides):
     """``cls`` (FIDNet or CENet) from a ``variants`` entry; ``overrides`` replace any other
     attribute (``activation``, ``peer_input``, ``aux``, ``remat``, ``axis_name`` ...)."""
-    dtype = check_build_args(cls.__name__, cls, variants, variant, num_classes, dtype, overrides)
-    kwargs = {**variants[variant], **overrides}
+    dtype, matmul_dtype = check_build_args(
+        cls.__name__, cls, variants, variant, num_classes, dtype, overrides
+    )
+    kwargs = {"matmul_dtype": matmul_dtype, **variants[variant], **overrides}
     if "activation" in kwargs:
         kwargs["activation"] = activation_name(kwargs["activation"])
     return cls(num_classes=num_classes, dtype=dtype, **kwargs)

@@ -34,6 +34,13 @@ tests check that); what differs is how XLA is asked to compute them, and why:
   log-sum-exp (never the ``[heads, T, S]`` probabilities), recomputes each chunk's
   probabilities once, and reads every large operand untransposed (XLA's CPU dot copies
   a transposed operand). ``query_chunk`` bounds the logits' memory on every path.
+* :func:`matmul`, :func:`dense_dot_general`, :func:`operand_conv` (the ``bfloat16_matmul``
+  compute policy of :mod:`~rangeformer_jax.models.options`): bfloat16 operands, float32
+  accumulation and result, for CPUs with bfloat16 dot instructions. Written out because
+  autodiff of ``matmul(x.astype(bf16), w.astype(bf16), preferred_element_type=f32)``
+  multiplies the float32 cotangent with a bfloat16 operand (which XLA upcasts: a float32
+  product) and rounds both gradients to bfloat16; the hand-written backward rounds the
+  cotangent once and keeps both products in the fast bf16 x bf16 -> f32 form.
 """
 
 from __future__ import annotations
@@ -69,6 +76,112 @@ def _gelu_bwd(x, g):
 
 
 gelu.defvjp(_gelu_fwd, _gelu_bwd)
+
+
+# ------------------------------------------------------------ bfloat16 matmul operands
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _operand_matmul(x: jax.Array, w: jax.Array, operand_dtype) -> jax.Array:
+    return _operand_matmul_fwd(x, w, operand_dtype)[0]
+
+
+def _operand_matmul_fwd(x, w, operand_dtype):
+    xo, wo = x.astype(operand_dtype), w.astype(operand_dtype)
+    return _dot32(xo, wo), (xo, wo)
+
+
+def _operand_matmul_bwd(operand_dtype, res, g):
+    xo, wo = res
+    go = g.astype(operand_dtype)
+    f32 = jnp.float32
+    dx = jax.lax.dot_general(go, wo, (((g.ndim - 1,), (1,)), ((), ())), preferred_element_type=f32)
+    k, n = wo.shape
+    dw = jax.lax.dot_general(
+        xo.reshape(-1, k), go.reshape(-1, n), (((0,), (0,)), ((), ())), preferred_element_type=f32
+    )
+    return dx, dw
+
+
+_operand_matmul.defvjp(_operand_matmul_fwd, _operand_matmul_bwd)
+
+
+def matmul(x: jax.Array, w: jax.Array, operand_dtype=None) -> jax.Array:
+    """``x [..., K] @ w [K, N]``; with ``operand_dtype`` (bfloat16) both operands, and in the
+    backward the cotangent, are rounded to it and every product is accumulated and returned
+    in float32 (the float32 gradients of the rounded forward, up to the cotangent's
+    rounding). ``operand_dtype=None`` is the plain ``x @ w``."""
+    if operand_dtype is None:
+        return x @ w
+    if w.ndim != 2:
+        raise ValueError(f"matmul: w must be [K, N], got shape {w.shape}")
+    f32 = jnp.float32
+    return _operand_matmul(x.astype(f32), w.astype(f32), operand_dtype)
+
+
+@functools.cache
+def dense_dot_general(operand_dtype):
+    """``nn.Dense(dot_general=...)`` for :func:`matmul` with ``operand_dtype`` (None: flax's
+    own ``lax.dot_general``)."""
+    if operand_dtype is None:
+        return None
+
+    def dot_general(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+        (lc, rc), (lb, rb) = dimension_numbers
+        if tuple(lc) != (lhs.ndim - 1,) or tuple(rc) != (0,) or lb or rb or rhs.ndim != 2:
+            raise ValueError(f"dense_dot_general: not a Dense contraction {dimension_numbers}")
+        return matmul(lhs, rhs, operand_dtype)
+
+    return dot_general
+
+
+def _frozen(v):
+    # Lists (flax's padding) -> tuples, so the options can be a custom_vjp static argument;
+    # named tuples (ConvDimensionNumbers) stay as they are.
+    return tuple(_frozen(e) for e in v) if type(v) in (list, tuple) else v
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _operand_conv(x: jax.Array, k: jax.Array, operand_dtype, options: tuple) -> jax.Array:
+    return _operand_conv_fwd(x, k, operand_dtype, options)[0]
+
+
+def _operand_conv_fwd(x, k, operand_dtype, options):
+    xo, ko = x.astype(operand_dtype), k.astype(operand_dtype)
+    y = jax.lax.conv_general_dilated(xo, ko, **dict(options), preferred_element_type=jnp.float32)
+    return y, (xo, ko)
+
+
+def _operand_conv_bwd(operand_dtype, options, res, g):
+    # Both gradients are convolutions of bf16 operands (XLA accumulates them in float32),
+    # rounded to bf16 once; asking for float32 results here would make JAX's transpose
+    # rules multiply a float32 operand, which XLA upcasts to a float32 convolution.
+    xo, ko = res
+    _, vjp = jax.vjp(lambda a, b: jax.lax.conv_general_dilated(a, b, **dict(options)), xo, ko)
+    dx, dk = vjp(g.astype(operand_dtype))
+    return dx.astype(jnp.float32), dk.astype(jnp.float32)
+
+
+_operand_conv.defvjp(_operand_conv_fwd, _operand_conv_bwd)
+
+
+@functools.cache
+def operand_conv(operand_dtype):
+    """``nn.Conv(conv_general_dilated=...)``: ``lax.conv_general_dilated`` with bf16
+    operands and a float32 result (None: flax's own)."""
+    if operand_dtype is None:
+        return None
+
+    def conv_general_dilated(lhs, rhs, window_strides, padding, *args, **kwargs):
+        # flax passes lax.conv_general_dilated's arguments, positionally or by name.
+        names = ("lhs_dilation", "rhs_dilation", "dimension_numbers", "feature_group_count")
+        options = {**dict(zip(names, args, strict=False)), **kwargs}
+        options["window_strides"] = window_strides
+        options["padding"] = padding
+        options.pop("preferred_element_type", None)
+        frozen = tuple((key, _frozen(v)) for key, v in sorted(options.items()))
+        f32 = jnp.float32
+        return _operand_conv(lhs.astype(f32), rhs.astype(f32), operand_dtype, frozen)
+
+    return conv_general_dilated
 
 
 # ------------------------------------------------------------ depthwise conv
@@ -227,11 +340,14 @@ def patchify(x: jax.Array, r: int) -> jax.Array:
     return x.reshape(b, ho, wo, r * r * c)
 
 
-def patchify_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | None = None) -> jax.Array:
+def patchify_conv(
+    x: jax.Array, kernel: jax.Array, bias: jax.Array | None = None, operand_dtype=None
+) -> jax.Array:
     """Conv with kernel = stride = r and no padding, as patchify + matmul.
 
     x: ``[B, H, W, Cin]``; kernel: ``[r, r, Cin, Cout]`` (``nn.Conv`` layout); bias ``[Cout]``.
-    Returns ``[B, H//r, W//r, Cout]``.
+    Returns ``[B, H//r, W//r, Cout]``. ``operand_dtype``: that of the matmul's operands
+    (:func:`matmul`).
     """
     r = kernel.shape[0]
     if kernel.shape[1] != r or kernel.shape[2] != x.shape[-1]:
@@ -239,7 +355,7 @@ def patchify_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | None = None
             f"patchify_conv: kernel must be [r, r, {x.shape[-1]}, Cout], got {kernel.shape}"
         )
     w = kernel.reshape(r * r * kernel.shape[2], kernel.shape[3]).astype(x.dtype)
-    out = patchify(x, r) @ w
+    out = matmul(patchify(x, r), w, operand_dtype)
     return out if bias is None else out + bias.astype(x.dtype)
 
 
@@ -257,7 +373,7 @@ def reference_patchify_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | N
 
 
 # ------------------------------------------------------------ overlap conv
-def _conv_same(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+def _conv_same(x: jax.Array, kernel: jax.Array, stride: int, out_dtype=None) -> jax.Array:
     p = kernel.shape[0] // 2
     return jax.lax.conv_general_dilated(
         x,
@@ -265,27 +381,44 @@ def _conv_same(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
         window_strides=(stride, stride),
         padding=((p, p), (p, p)),
         dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        preferred_element_type=out_dtype,
     )
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
-def overlap_conv(x: jax.Array, kernel: jax.Array, stride: int) -> jax.Array:
+def overlap_conv(x: jax.Array, kernel: jax.Array, stride: int, operand_dtype=None) -> jax.Array:
     """k x k conv, zero padding k//2, stride s: ``[B, H, W, Cin]`` -> ``[B, Ho, Wo, Cout]``.
 
     kernel ``[k, k, Cin, Cout]`` (``nn.Conv`` layout), k odd. The forward and the input
     gradient are XLA's convolutions; the kernel gradient is written as k*k matmuls
     ``window_ij^T @ dy`` (`_overlap_conv_bwd`), because XLA's CPU weight-gradient
-    convolution is much slower than those matmuls.
+    convolution is much slower than those matmuls. With ``operand_dtype`` (bfloat16, the
+    ``bfloat16_matmul`` policy) x, kernel and the cotangent are rounded to it and the
+    forward and the kernel gradient accumulate and return float32 (the input gradient is
+    rounded once, as in :func:`operand_conv`).
     """
-    return _conv_same(x, kernel, stride)
+    if operand_dtype is None:
+        return _overlap_conv(x, kernel, stride, None)
+    f32 = jnp.float32
+    return _overlap_conv(x.astype(f32), kernel.astype(f32), stride, operand_dtype)
 
 
-def _overlap_conv_fwd(x, kernel, stride):
-    return _conv_same(x, kernel, stride), (x, kernel)
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
+def _overlap_conv(x, kernel, stride, operand_dtype):
+    return _overlap_conv_fwd(x, kernel, stride, operand_dtype)[0]
 
 
-def _overlap_conv_bwd(stride, res, dy):
+def _overlap_conv_fwd(x, kernel, stride, operand_dtype):
+    if operand_dtype is None:
+        return _conv_same(x, kernel, stride), (x, kernel)
+    xo, ko = x.astype(operand_dtype), kernel.astype(operand_dtype)
+    return _conv_same(xo, ko, stride, jnp.float32), (xo, ko)
+
+
+def _overlap_conv_bwd(stride, operand_dtype, res, dy):
     x, kernel = res
+    out_dtype = kernel.dtype if operand_dtype is None else jnp.float32
+    if operand_dtype is not None:
+        dy = dy.astype(operand_dtype)
     k, cin, cout = kernel.shape[0], kernel.shape[2], kernel.shape[3]
     _, vjp_x = jax.vjp(lambda x_: _conv_same(x_, kernel, stride), x)
     (dx,) = vjp_x(dy)
@@ -310,10 +443,10 @@ def _overlap_conv_bwd(stride, res, dy):
             for i in range(k)
         ]
     )
-    return dx, dk.astype(kernel.dtype)
+    return dx.astype(x.dtype if operand_dtype is None else out_dtype), dk.astype(out_dtype)
 
 
-overlap_conv.defvjp(_overlap_conv_fwd, _overlap_conv_bwd)
+_overlap_conv.defvjp(_overlap_conv_fwd, _overlap_conv_bwd)
 
 
 # ------------------------------------------------------------ bilinear upsampling
@@ -519,7 +652,7 @@ def _cpu_attention_bwd(cs, res, dout):
             dvs.append(_dot32(p.astype(v.dtype), doc[:, n]))  # summed over chunks in f32
             dp = _dot32(vb[:, n], doc[:, n].T)
             ds = (p * (dp - dc[None, :])).astype(q.dtype)
-            dqs.append((kb[:, n].T @ ds).T)
+            dqs.append(_dot32(kb[:, n].T, ds).T)
             dks.append(_dot32(ds, qc[:, n]) * scale)
         bi = index // per_image
         add = lambda acc, x: jax.lax.dynamic_update_index_in_dim(
@@ -527,7 +660,7 @@ def _cpu_attention_bwd(cs, res, dout):
         )
         dk = add(dk, jnp.stack(dks, axis=1).astype(dk.dtype))
         dv = add(dv, jnp.stack(dvs, axis=1).astype(dv.dtype))
-        return (dk, dv), jnp.stack(dqs, axis=1)
+        return (dk, dv), jnp.stack(dqs, axis=1).astype(q.dtype)
 
     zeros = lambda a: jnp.zeros(a.shape, jnp.float32)
     (dk, dv), dq = jax.lax.scan(body, (zeros(k), zeros(v)), jnp.arange(b * per_image))

@@ -1,32 +1,91 @@
 """The construction checks every network's `get_model` shares: variant, class count,
-compute dtype and attribute overrides, each rejected with a message naming it."""
+compute-dtype policy and attribute overrides, each rejected with a message naming it.
+
+Compute-dtype policies (``model.dtype``), as (compute dtype, matmul operand dtype):
+
+* ``float32``, ``bfloat16``, ``float16``: everything computed in that dtype (params stay
+  float32). ``bfloat16`` with remat is the accelerators' setting (BENCHMARKS.md, aot).
+* ``bfloat16_matmul``: every matmul and convolution takes bfloat16 operands and
+  accumulates and returns float32 (:func:`~rangeformer_jax.models.numerics.matmul`);
+  normalisation, softmax, GELU, residuals, the depthwise conv's shifted adds, the
+  upsampling and the losses stay float32. For CPUs with bfloat16 dot instructions, where
+  XLA runs bf16 x bf16 -> f32 products faster than float32 ones; XLA's CPU backend
+  upcasts full bfloat16 arithmetic, so ``bfloat16`` is slower there.
+* ``cpu_auto``: ``bfloat16_matmul`` on a CPU that has bfloat16 dot instructions
+  (:func:`cpu_has_bf16_dot`), ``float32`` elsewhere; the CPU configs' default.
+"""
 
 from __future__ import annotations
 
+import functools
+import pathlib
 from collections.abc import Mapping
 from typing import Any
 
 import jax.numpy as jnp
 
-DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16, "float16": jnp.float16}
+POLICIES = {
+    "float32": (jnp.float32, None),
+    "bfloat16": (jnp.bfloat16, None),
+    "float16": (jnp.float16, None),
+    "bfloat16_matmul": (jnp.float32, jnp.bfloat16),
+}
+AUTO = "cpu_auto"
+
+# /proc/cpuinfo flags of bfloat16 dot instructions: AVX512-BF16 and AMX-BF16 on x86-64
+# (AMD Zen 4 and later, Intel Cooper Lake / Sapphire Rapids and later), BF16 (FEAT_BF16)
+# on Arm. Without them XLA emulates bf16 products and bfloat16_matmul is slower.
+BF16_DOT_FLAGS = frozenset({"avx512_bf16", "amx_bf16", "bf16"})
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_has_bf16_dot(cpuinfo: str = "/proc/cpuinfo") -> bool:
+    """Whether this host's CPU has bfloat16 dot instructions (:data:`BF16_DOT_FLAGS` in the
+    ``flags`` / ``Features`` lines of ``cpuinfo``); False where it cannot be read."""
+    try:
+        text = pathlib.Path(cpuinfo).read_text()
+    except OSError:
+        return False
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features") and BF16_DOT_FLAGS & set(value.split()):
+            return True
+    return False
+
+
+def resolve_policy(name: str) -> str:
+    """The policy ``name`` stands for on this host (``cpu_auto`` resolved); ValueError for
+    an unknown name."""
+    if name == AUTO:
+        return "bfloat16_matmul" if cpu_has_bf16_dot() else "float32"
+    if name not in POLICIES:
+        raise ValueError(f"unknown dtype {name!r}; choose from {sorted(POLICIES) + [AUTO]}")
+    return name
+
+
+def policy_dtypes(dtype) -> tuple[Any, Any]:
+    """(compute dtype, matmul operand dtype or None) of a policy name or a jnp dtype."""
+    if isinstance(dtype, str):
+        return POLICIES[resolve_policy(dtype)]
+    return jnp.dtype(dtype).type, None
 
 
 def check_build_args(
     who: str, cls, variants: Mapping[str, Any], variant: str, num_classes, dtype, overrides
 ):
-    """The jnp compute dtype of `dtype` (a name or a jnp dtype), after checking that
-    `variant` is in `variants`, `num_classes` a positive int and every key of `overrides`
-    an attribute of the flax module `cls`; `who` starts each message."""
+    """(compute dtype, matmul operand dtype) of `dtype` (a policy name or a jnp dtype),
+    after checking that `variant` is in `variants`, `num_classes` a positive int and every
+    key of `overrides` an attribute of the flax module `cls`; `who` starts each message."""
     if variant not in variants:
         raise ValueError(f"{who}: unknown variant {variant!r}; choose from {sorted(variants)}")
     if not isinstance(num_classes, int) or num_classes < 1:
         raise ValueError(f"{who}: num_classes must be a positive int, got {num_classes!r}")
-    if isinstance(dtype, str):
-        if dtype not in DTYPES:
-            raise ValueError(f"{who}: unknown dtype {dtype!r}; choose from {sorted(DTYPES)}")
-        dtype = DTYPES[dtype]
+    try:
+        dtypes = policy_dtypes(dtype)
+    except ValueError as e:
+        raise ValueError(f"{who}: {e}") from None
     fields = set(cls.__dataclass_fields__) - {"parent", "name"}
     bad = sorted(set(overrides) - fields)
     if bad:
         raise ValueError(f"{who}: unknown {cls.__name__} attribute(s) {bad}")
-    return dtype
+    return dtypes

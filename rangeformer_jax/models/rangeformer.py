@@ -52,8 +52,10 @@ import jax.numpy as jnp
 
 from rangeformer_jax.models.numerics import (
     attention,
+    dense_dot_general,
     depthwise_conv,
     gelu,
+    matmul,
     overlap_conv,
     patchify_conv,
     upsample_bilinear,
@@ -123,12 +125,18 @@ class RangeEmbedding(nn.Module):
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool) -> jax.Array:
         for i, f in enumerate(self.features):
             x = nn.Dense(
-                f, use_bias=False, dtype=self.dtype, param_dtype=self.param_dtype, name=f"fc{i}"
+                f,
+                use_bias=False,
+                dtype=self.dtype,
+                param_dtype=self.param_dtype,
+                dot_general=dense_dot_general(self.matmul_dtype),
+                name=f"fc{i}",
             )(x)
             x = nn.BatchNorm(
                 use_running_average=not train,
@@ -153,6 +161,7 @@ class OverlapConv(nn.Module):
     stride: int = 1
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -166,8 +175,8 @@ class OverlapConv(nn.Module):
             self.param_dtype,
         )
         bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
-        x = x.astype(self.dtype)
-        return overlap_conv(x, kernel.astype(self.dtype), self.stride) + bias.astype(self.dtype)
+        x, kernel = x.astype(self.dtype), kernel.astype(self.dtype)
+        return overlap_conv(x, kernel, self.stride, self.matmul_dtype) + bias.astype(self.dtype)
 
 
 class OverlapPatchEmbed(nn.Module):
@@ -182,6 +191,7 @@ class OverlapPatchEmbed(nn.Module):
     epsilon: float = 1e-5
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -191,6 +201,7 @@ class OverlapPatchEmbed(nn.Module):
             self.stride,
             dtype=self.dtype,
             param_dtype=self.param_dtype,
+            matmul_dtype=self.matmul_dtype,
             name="proj",
         )(x)
         return nn.LayerNorm(
@@ -207,6 +218,7 @@ class PatchifyConv(nn.Module):
     ratio: int
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -218,7 +230,7 @@ class PatchifyConv(nn.Module):
             self.param_dtype,
         )
         bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype)
-        return patchify_conv(x.astype(self.dtype), kernel, bias)
+        return patchify_conv(x.astype(self.dtype), kernel, bias, self.matmul_dtype)
 
 
 class EfficientAttention(nn.Module):
@@ -239,6 +251,7 @@ class EfficientAttention(nn.Module):
     epsilon: float = 1e-5
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -248,22 +261,29 @@ class EfficientAttention(nn.Module):
             )
         b, h, w, c = x.shape
         hd = self.dim // self.num_heads
+        mm = dict(dtype=self.dtype, param_dtype=self.param_dtype, matmul_dtype=self.matmul_dtype)
         dense = lambda name: nn.Dense(
-            self.dim, dtype=self.dtype, param_dtype=self.param_dtype, name=name
+            self.dim,
+            dtype=self.dtype,
+            param_dtype=self.param_dtype,
+            dot_general=dense_dot_general(self.matmul_dtype),
+            name=name,
         )
         q = dense("query")(x).reshape(b, h * w, self.num_heads, hd)
         kv = x
         if self.sr_ratio > 1:
-            kv = PatchifyConv(
-                self.dim, self.sr_ratio, dtype=self.dtype, param_dtype=self.param_dtype, name="sr"
-            )(x)
+            kv = PatchifyConv(self.dim, self.sr_ratio, name="sr", **mm)(x)
             kv = nn.LayerNorm(
                 epsilon=self.epsilon, dtype=self.dtype, param_dtype=self.param_dtype, name="sr_norm"
             )(kv)
         s = kv.shape[1] * kv.shape[2]
         k = dense("key")(kv).reshape(b, s, self.num_heads, hd)
         v = dense("value")(kv).reshape(b, s, self.num_heads, hd)
-        out = attention(q, k, v, self.implementation, self.query_chunk)
+        if self.matmul_dtype is not None:
+            # Operands of both attention products; the logits and the softmax stay float32
+            # (numerics.attention accumulates both products in float32).
+            q, k, v = (a.astype(self.matmul_dtype) for a in (q, k, v))
+        out = attention(q, k, v, self.implementation, self.query_chunk).astype(self.dtype)
         return dense("proj")(out.reshape(b, h, w, self.dim))
 
 
@@ -298,14 +318,17 @@ class MixFFN(nn.Module):
     hidden: int
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
-        x = nn.Dense(self.hidden, name="fc1", **kw)(x)
+        dot = dense_dot_general(self.matmul_dtype)
+        x = nn.Dense(self.hidden, dot_general=dot, name="fc1", **kw)(x)
+        # The depthwise conv is shifted multiply-adds, not a matmul: float32 in every policy.
         x = DepthwiseConv(self.hidden, name="dwconv", **kw)(x)
         x = gelu(x)
-        return nn.Dense(self.dim, name="fc2", **kw)(x)
+        return nn.Dense(self.dim, dot_general=dot, name="fc2", **kw)(x)
 
 
 # ------------------------------------------------------------ transformer block and encoder (§3.2)
@@ -340,6 +363,7 @@ class Block(nn.Module):
     attn_implementation: str | None = None
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -351,12 +375,14 @@ class Block(nn.Module):
             self.sr_ratio,
             query_chunk=self.query_chunk,
             implementation=self.attn_implementation,
+            matmul_dtype=self.matmul_dtype,
             name="attn",
             **kw,
         )(y)
         x = x + DropPath(self.drop_path, name="drop_path1")(y, train)
         y = nn.LayerNorm(epsilon=self.epsilon, name="norm2", **kw)(x)
-        y = MixFFN(self.dim, int(self.dim * self.mlp_ratio), name="mlp", **kw)(y)
+        hidden = int(self.dim * self.mlp_ratio)
+        y = MixFFN(self.dim, hidden, matmul_dtype=self.matmul_dtype, name="mlp", **kw)(y)
         return x + DropPath(self.drop_path, name="drop_path2")(y, train)
 
 
@@ -392,6 +418,7 @@ class Encoder(nn.Module):
     attn_implementation: str | None = None
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> list[jax.Array]:
@@ -417,6 +444,7 @@ class Encoder(nn.Module):
                 self.patch_sizes[i],
                 self.strides[i],
                 epsilon=self.embed_epsilon,
+                matmul_dtype=self.matmul_dtype,
                 name=f"patch_embed_{i}",
                 **kw,
             )(x)
@@ -430,6 +458,7 @@ class Encoder(nn.Module):
                     epsilon=self.block_epsilon,
                     query_chunk=self.query_chunk,
                     attn_implementation=self.attn_implementation,
+                    matmul_dtype=self.matmul_dtype,
                     name=f"block_{i}_{j}",
                     **kw,
                 )(x, train)
@@ -488,6 +517,7 @@ class SemanticHead(nn.Module):
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(
@@ -506,11 +536,11 @@ class SemanticHead(nn.Module):
         for i, f in enumerate(feats):
             w, b = _DenseParams(self.embed_dim, name=f"linear_c_{i}", **kw)(f.shape[-1])
             wf = fuse_kernel[i * self.embed_dim : (i + 1) * self.embed_dim]
-            y = upsample_bilinear(f @ (w @ wf) + b @ wf, size)
+            y = upsample_bilinear(matmul(f, w @ wf, self.matmul_dtype) + b @ wf, size)
             fused = y if fused is None else fused + y
             if with_aux:
                 wa, ba = _DenseParams(self.num_classes, name=f"aux_{i}", **kw)(self.embed_dim)
-                a = f @ (w @ wa) + (b @ wa + ba)
+                a = matmul(f, w @ wa, self.matmul_dtype) + (b @ wa + ba)
                 aux.append(upsample_bilinear(a, size).astype(jnp.float32))
         fused = nn.BatchNorm(
             use_running_average=not train,
@@ -522,7 +552,8 @@ class SemanticHead(nn.Module):
         )(fused)
         fused = nn.relu(fused)
         h = nn.Dropout(self.dropout, deterministic=not train)(fused)
-        logits = nn.Dense(self.num_classes, name="classifier", **kw)(h)
+        dot = dense_dot_general(self.matmul_dtype)
+        logits = nn.Dense(self.num_classes, dot_general=dot, name="classifier", **kw)(h)
         return logits.astype(jnp.float32), fused, tuple(aux)
 
 
@@ -543,11 +574,13 @@ class PanopticHead(nn.Module):
     hidden: int = 128
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> tuple[jax.Array, jax.Array]:
         kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
         outs = []
+        kw["dot_general"] = dense_dot_general(self.matmul_dtype)
         for name, k in (("heatmap", 1), ("offset", 2)):
             y = nn.Dense(self.hidden, name=f"{name}_fc0", **kw)(x)
             y = nn.Dense(k, name=f"{name}_fc1", **kw)(gelu(y))
@@ -584,9 +617,10 @@ class RangeFormer(nn.Module):
     axis_name: str | None = None
     dtype: Dtype = jnp.float32
     param_dtype: Dtype = jnp.float32
+    matmul_dtype: Dtype | None = None
 
     def setup(self):
-        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
+        kw = dict(dtype=self.dtype, param_dtype=self.param_dtype, matmul_dtype=self.matmul_dtype)
         self.rem = RangeEmbedding(tuple(self.rem_features), axis_name=self.axis_name, **kw)
         self.encoder = Encoder(
             hidden_sizes=tuple(self.hidden_sizes),
@@ -651,18 +685,21 @@ def get_model(
 ) -> RangeFormer:
     """Build a :class:`RangeFormer` from a :data:`VARIANTS` entry.
 
-    ``dtype`` is the compute dtype (jnp dtype or "float32"/"bfloat16"); params stay float32.
+    ``dtype`` is the compute dtype (a jnp dtype) or a policy name of
+    :mod:`~rangeformer_jax.models.options` ("float32", "bfloat16", "bfloat16_matmul",
+    "cpu_auto"); params stay float32.
     ``remat=True`` also sets ``query_chunk`` to :data:`DEFAULT_REMAT_QUERY_CHUNK` unless given.
     ``overrides`` replace any other :class:`RangeFormer` attribute (e.g. ``axis_name``,
     ``drop_path_rate``, ``sr_ratios``).
     """
-    dtype = check_build_args(
+    dtype, matmul_dtype = check_build_args(
         "get_model", RangeFormer, VARIANTS, variant, num_classes, dtype, overrides
     )
     kwargs = dict(VARIANTS[variant])
     if remat:
         kwargs["query_chunk"] = DEFAULT_REMAT_QUERY_CHUNK
     kwargs.update(overrides)
+    kwargs.setdefault("matmul_dtype", matmul_dtype)
     return RangeFormer(
         num_classes=num_classes, panoptic=panoptic, dtype=dtype, remat=remat, **kwargs
     )
