@@ -14,6 +14,7 @@ must be multiples of it (RangeFormer's; FIDNet and CENet take any size).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Mapping
 from typing import Any
 
@@ -28,6 +29,8 @@ STRIDE = rangeformer.STRIDE
 # model.name -> the network's file (each has VARIANTS and model_from_config).
 _MODULES = {"rangeformer": rangeformer, "fidnet": fidnet, "cenet": cenet}
 NETWORKS = tuple(_MODULES)
+
+log = logging.getLogger(__name__)
 
 # model keys only FIDNet / CENet read (rangeformer_jax/config.py), and their defaults.
 _PEER_KEYS = {"activation": "leaky_relu", "peer_input": False}
@@ -46,6 +49,11 @@ def build(model_config: Mapping[str, Any], axis_name: str | None = None):
     if name == "rangeformer":
         for key in _PEER_KEYS:
             cfg.pop(key, None)
+    if cfg.get("dtype") == options.AUTO:
+        # Resolved per host: say which, since the same config computes differently elsewhere.
+        log.info(
+            "model.dtype %s: %s on this host", options.AUTO, options.resolve_policy(options.AUTO)
+        )
     return _MODULES[name].model_from_config(cfg)
 
 
