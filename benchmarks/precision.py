@@ -55,9 +55,10 @@ def run(name: str, config, policy: str) -> dict:
     return {"wall": time.perf_counter() - t0, "miou": final["point_miou"], "workdir": workdir}
 
 
-def compare_runs(name: str, get_config, wall_target: float | None) -> dict:
-    """Both policies of one config; prints the rows and the targets."""
-    runs = {p: run(name, get_config(), p) for p in POLICIES}
+def compare_runs(key: str, name: str, get_config, wall_target: float | None) -> dict:
+    """Both policies of one config (workdirs OUT/<key>_<policy>); prints the rows and the
+    targets."""
+    runs = {p: run(key, get_config(), p) for p in POLICIES}
     a, b = runs["float32"], runs["bfloat16_matmul"]
     print(f"\n== {name}: same config, seed and steps ==")
     print("| model.dtype | wall time | final point mIoU |\n|---|---|---|")
@@ -102,10 +103,11 @@ def main(argv=None) -> None:
         f"/proc/cpuinfo: {'yes' if options.cpu_has_bf16_dot() else 'no'}"
         f" (cpu_auto = {options.resolve_policy('cpu_auto')})"
     )
-    runs = compare_runs("demo (configs/demo.py)", demo.get_config, 0.25)
+    runs = compare_runs("demo", "demo (configs/demo.py)", demo.get_config, 0.25)
     logits_check(runs["float32"]["workdir"])
     if a.real:
-        compare_runs("real scans (configs/kitti.py:tiny)", lambda: kitti.get_config("tiny"), None)
+        tiny = lambda: kitti.get_config("tiny")
+        compare_runs("kitti_tiny", "real scans (configs/kitti.py:tiny)", tiny, None)
 
 
 if __name__ == "__main__":

@@ -155,9 +155,10 @@ def test_every_network_runs_its_matmuls_on_bf16_operands_and_returns_float32(
         for what, acc, want in (("forward", fwd, want_fwd), ("gradient", grad, want_grad)):
             share = acc["bf16"] / (acc["bf16"] + acc["other"])
             assert share >= want and (want > 0 or share == 0), (module.__name__, what, share)
-    out = mixed.apply(v, x)
+    # (shapes only: float32 logits and float32 gradients)
+    out = jax.eval_shape(mixed.apply, v, x)
     assert out["logits"].dtype == jnp.float32
-    grads = jax.grad(lambda p: loss(p, mixed))(v["params"])
+    grads = jax.eval_shape(jax.grad(lambda p: loss(p, mixed)), v["params"])
     assert {g.dtype for g in jax.tree_util.tree_leaves(grads)} == {jnp.dtype(jnp.float32)}
 
 
