@@ -148,7 +148,7 @@ def test_stacked_str_rangepost_puts_each_point_back_once(predictor, scan):
     pred = inference.Predictor(
         predictor.model, predictor.params, predictor.batch_stats, predictor.config
     )
-    pred._forward = _oracle_forward()
+    pred._forwards[None] = _oracle_forward()  # the forward of the model's own dtype
     out = pred(pts, postprocess="none")
     opts = pred.options(postprocess="none")
     rec = pred.rasterize(pts, opts)[0]

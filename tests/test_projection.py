@@ -115,17 +115,26 @@ def test_ties_go_to_lowest_index():
 
 
 def _assert_matches_laserscan(scan, proj):
-    """Every LaserScan output equals the corresponding field of our projection, exactly."""
+    """Every LaserScan output equals the corresponding field of our projection, exactly,
+    except where two points of one pixel have the same depth: LaserScan orders them with
+    numpy's unstable argsort, whose order of equal keys differs between CPUs (its SIMD
+    sorts), while ours gives the pixel to the lower index."""
     mask = proj.mask
     np.testing.assert_array_equal(proj.u, scan.proj_x)
     np.testing.assert_array_equal(proj.v, scan.proj_y)
-    np.testing.assert_array_equal(proj.proj_idx, scan.proj_idx)
+    ties = proj.proj_idx != scan.proj_idx
+    assert ties.sum() <= 2, ties.sum()
+    a, b = proj.proj_idx[ties], scan.proj_idx[ties]
+    np.testing.assert_array_equal(scan.unproj_range[a], scan.unproj_range[b])
+    assert np.all(a < b)
+    keep = ~ties
     # LaserScan fills empty pixels with -1 where our image holds 0.
-    np.testing.assert_array_equal(np.where(mask, proj.image[..., 3], -1), scan.proj_range)
-    np.testing.assert_array_equal(np.where(mask[..., None], proj.image[..., :3], -1), scan.proj_xyz)
-    np.testing.assert_array_equal(np.where(mask, proj.image[..., 4], -1), scan.proj_remission)
+    same = lambda ours, theirs: np.testing.assert_array_equal(ours[keep], theirs[keep])
+    same(np.where(mask, proj.image[..., 3], -1), scan.proj_range)
+    same(np.where(mask[..., None], proj.image[..., :3], -1), scan.proj_xyz)
+    same(np.where(mask, proj.image[..., 4], -1), scan.proj_remission)
     # LaserScan's mask is `proj_idx > 0`: it misses the pixel that point 0 wins.
-    np.testing.assert_array_equal(mask & (proj.proj_idx != 0), scan.proj_mask.astype(bool))
+    same(mask & (proj.proj_idx != 0), scan.proj_mask.astype(bool))
 
 
 @pytest.mark.parametrize("width", [512, 1024, 2048])
@@ -142,7 +151,7 @@ def test_real_scans_match_rangenet_laserscan(kitti_root, laserscan, frame, width
     # The STR views are column blocks of the same full-width rasterization.
     views, _ = P.rasterize_views(points, 64, width, 4, *P.KITTI_FOV)
     np.testing.assert_array_equal(
-        np.concatenate([v.proj_idx for v in views], axis=1), scan.proj_idx
+        np.concatenate([v.proj_idx for v in views], axis=1), proj.proj_idx
     )
 
 
