@@ -387,8 +387,6 @@ def main(argv=None) -> int:
     if script_args is not None and len(names) != 1:
         ap.error("--script-args needs exactly one benchmark in --only")
     out = pathlib.Path(args.out)
-    previous = out.read_text() if out.exists() else ""
-    old = _sections(previous)
     new, failed = {}, []
     for n in names:
         want = BY_NAME[n].backend
@@ -402,6 +400,10 @@ def main(argv=None) -> int:
         new[n], ok = run(BY_NAME[n], args.quick, args.timeout, script_args)
         if not ok:
             failed.append(n)
+    # Read only now: a run takes up to an hour, and the report may have changed meanwhile
+    # (another section regenerated, the manual part edited); only our sections replace.
+    previous = out.read_text() if out.exists() else ""
+    old = _sections(previous)
     merged = [new.get(b.name) or old.get(b.name) for b in BENCHES]
     text = HEADER.format(machine=machine()) + "\n" + "\n".join(s for s in merged if s)
     if _manual(previous):

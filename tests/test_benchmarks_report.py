@@ -77,6 +77,25 @@ def test_a_gpu_section_is_kept_without_a_gpu(tmp_path, monkeypatch):
     assert not ran and run_all._sections(out.read_text())["device_check"] == kept
 
 
+def test_edits_made_while_a_section_runs_are_kept(tmp_path, monkeypatch):
+    # A section runs for up to an hour; another section regenerated (or the manual part
+    # edited) meanwhile must survive: the report is read after the run, not before.
+    out = tmp_path / "BENCHMARKS.md"
+    out.write_text("# Benchmarks\n\n<!-- bench:aot -->\nold aot\n<!-- /bench:aot -->\n")
+    newer = "<!-- bench:aot -->\nnew aot\n<!-- /bench:aot -->\n"
+
+    def meanwhile(bench, *a, **k):
+        out.write_text(f"# Benchmarks\n\n{newer}\n{run_all.MANUAL}\nhand-written\n")
+        return f"<!-- bench:{bench.name} -->\nfresh\n<!-- /bench:{bench.name} -->\n", True
+
+    monkeypatch.setattr(run_all, "run", meanwhile)
+    monkeypatch.setattr(run_all, "_backend", lambda: "cpu")
+    assert run_all.main(["--only", "precision", "--out", str(out)]) == 0
+    sections = run_all._sections(out.read_text())
+    assert sections["aot"] == newer and "fresh" in sections["precision"]
+    assert out.read_text().endswith("hand-written\n")
+
+
 def test_shared_data_root_honours_the_environment(monkeypatch, tmp_path):
     monkeypatch.setenv("RANGEFORMER_SHARED_DATA", str(tmp_path))
     assert common.shared_data_root() == tmp_path
