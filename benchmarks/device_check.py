@@ -17,9 +17,10 @@ the others, the rest skipped once ``--budget-s`` is spent:
    "highest" matmul precision, bfloat16) against the same parameters on the host's CPU in
    float32 (relative L2 error, argmax agreement); cuDNN against XLA attention at the
    stage-1 shape of 64x2048.
-2. ``train``: the real train step of ``configs/kitti.py:base`` in bfloat16 with remat at
-   batch 32, STR 64x384 (Z = 5) then full 64x2048: scans/s, the compiled step's memory per
-   sample and the allocator's peak (target: <= 2.5 GB per 64x2048 sample).
+2. ``train``: the real train step of ``configs/kitti.py:base`` in bfloat16 with remat
+   (``--quick``: float32, no remat) at batch 32, STR 64x384 (Z = 5) then full 64x2048:
+   scans/s, the compiled step's memory per sample and the allocator's peak (target:
+   <= 2.5 GB per 64x2048 sample).
 3. ``forward``: ``base`` encoder + semantic head (the model benchmark's function) at
    64x2048 and 64x384, batch 1, float32 and bfloat16, with XLA and with cuDNN attention,
    against the Hugging Face PyTorch SegFormer of the same configuration on the same GPU
@@ -88,14 +89,17 @@ def parity(a) -> dict:
     # Committed to the CPU (device_put), so the reference runs there.
     variables = jax.device_put(_init(m32, 16, 64), cpu)
     x = jax.device_put(jax.random.normal(jax.random.key(2), (1, h, w, 6)), cpu)
-    logits = lambda m: jax.jit(lambda v, x: m.apply(v, x, train=False)["logits"])
-    ref = np.asarray(logits(m32)(variables, x))
+    # One jitted function per model: each compiles once per device and precision.
+    logits = {
+        m: jax.jit(lambda v, x, m=m: m.apply(v, x, train=False)["logits"]) for m in (m32, m16)
+    }
+    ref = np.asarray(logits[m32](variables, x))
     vg, xg = jax.device_put(variables, gpu), jax.device_put(x, gpu)
     out = {"size": f"{h}x{w}", "device": gpu.device_kind}
     runs = {"float32": (m32, None), "float32_highest": (m32, "highest"), "bfloat16": (m16, None)}
     for name, (m, precision) in runs.items():
         with _precision(precision):
-            y = np.asarray(logits(m)(vg, xg).astype(jnp.float32))
+            y = np.asarray(logits[m](vg, xg).astype(jnp.float32))
         out[name] = {
             "rel_l2": _rel(y, ref),
             "argmax_agree": float((y.argmax(-1) == ref.argmax(-1)).mean()),
@@ -308,7 +312,7 @@ def _train_bound(a, name, width, views, step_ms) -> dict:
     from benchmarks.train_throughput import step_config
     from rangeformer_jax import train
 
-    c = step_config(a.variant, width, views, a.batch, "bfloat16", True)
+    c = step_config(a.variant, width, views, a.batch, *a.train_policy)
     job = aot.Job("device", 1, "rangeformer", name, "train")
     lowered, _ = aot.lower(job, c, train.make_mesh(c))
     return bound_ms(lowered.compile(), step_ms)
@@ -320,7 +324,7 @@ def train_step(a) -> dict:
     rows = []
     dev = jax.devices()[0]
     for name, width, views in a.train_settings:
-        rate, total = measure(a.variant, width, views, a.batch, a.steps, "bfloat16", True)
+        rate, total = measure(a.variant, width, views, a.batch, a.steps, *a.train_policy)
         step_ms = 1e3 * a.batch / rate
         try:
             stats = dev.memory_stats() or {}
@@ -331,6 +335,8 @@ def train_step(a) -> dict:
                 "setting": name,
                 "image": f"64x{width // views}",
                 "batch": a.batch,
+                "dtype": a.train_policy[0],
+                "remat": a.train_policy[1],
                 "scans_per_s": rate,
                 "step_gb_per_sample": None if total is None else total / 1e9 / a.batch,
                 "peak_gb_so_far": stats.get("peak_bytes_in_use", 0) / 1e9 or None,
@@ -425,12 +431,12 @@ def summary(res: dict) -> str:
         elif name == "train":
             lines += _table(
                 ("setting", "image", "batch", "scans/s", "step GB/sample", "peak GB so far",
-                 "step ms", "bound ms", "x bound"),
+                 "step ms", "bound ms", "x bound", "dtype, remat"),
                 [
                     (row["setting"], row["image"], row["batch"], f"{row['scans_per_s']:.2f}",
                      _fmt(row["step_gb_per_sample"], ".2f"), _fmt(row["peak_gb_so_far"], ".1f"),
                      _fmt(row.get("step_ms"), ".0f"), _fmt(row.get("bound_ms"), ".0f"),
-                     _fmt(row.get("x_bound"), ".1f"))
+                     _fmt(row.get("x_bound"), ".1f"), f"{row['dtype']}, {row['remat']}")
                     for row in r["rows"]
                 ],
             )  # fmt: skip
@@ -459,11 +465,14 @@ def main(argv=None) -> int:
         a.variant, a.grad_variant, a.parity_size = "test", "test", (16, 64)
         a.speed_sizes, a.reps, a.batch, a.steps = [(16, 64)], 2, 2, 1
         a.train_settings = [("STR Z=2", 128, 2)]
+        # float32 without remat: on a CPU the bf16 + remat step compiles three times longer
+        a.train_policy = ("float32", False)
         a.peer_size = (16, 64)
     else:
         a.variant, a.grad_variant, a.parity_size = "base", "tiny", (64, 512)
         a.speed_sizes, a.reps, a.batch, a.steps = [(64, 2048), (64, 384)], 10, 32, 3
         a.train_settings = [("STR Z=5", 1920, 5), ("full width", 2048, 1)]
+        a.train_policy = ("bfloat16", True)  # the paper-scale configs' dtype and remat
         a.peer_size = (64, 2048)
     names = [n for n in a.only.split(",") if n] or list(SECTIONS)
     bad = [n for n in names if n not in SECTIONS]

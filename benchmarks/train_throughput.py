@@ -68,8 +68,8 @@ def measure(variant, width, views, batch, steps, dtype, remat):
     total = None if mem is None else total_bytes(mem)
     carry = {"state": state}
 
-    def one_step():
-        carry["state"], m = step(carry["state"], b)  # the state is donated: keep the new one
+    def one_step():  # the compiled program itself: calling `step` would compile it again
+        carry["state"], m = compiled(carry["state"], b)  # donated: keep the new state
         jax.block_until_ready(m["loss"])
 
     return batch / common.timed(one_step, steps).wall, total

@@ -22,7 +22,8 @@ def test_quick_run_writes_every_section(tmp_path, capsys):
     # the dtype recorded is the model's own: a bfloat16 row really ran in bfloat16
     ours = {(r["dtype"], r["matmul"]) for r in rows if r["who"] == "ours"}
     assert ours == {("float32", "default"), ("float32", "highest"), ("bfloat16", "default")}
-    assert secs["train"]["result"]["rows"][0]["scans_per_s"] > 0
+    train = secs["train"]["result"]["rows"][0]
+    assert train["scans_per_s"] > 0 and (train["dtype"], train["remat"]) == ("float32", False)
     md = (tmp_path / "device_check.md").read_text()
     assert "## train" in md and "| STR Z=2 | 64x64 | 2 |" in md
     assert md.strip() in capsys.readouterr().out

@@ -26,6 +26,9 @@ from rangeformer_jax.data import nuscenes as nu
 from rangeformer_jax.data import projection as P
 from rangeformer_jax.data import semantic_kitti as sk
 
+# The module's trained workdir is built once: on one xdist worker (--dist loadgroup).
+pytestmark = pytest.mark.xdist_group("inference")
+
 C = L.SEMANTIC_KITTI.num_classes
 NUM_SUB, STR_VIEWS = 2, 2
 

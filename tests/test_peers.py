@@ -290,7 +290,7 @@ def test_loss_with_three_aux_heads_and_a_train_step():
     model = cenet.get_model("test", K)
     x = jax.random.normal(jax.random.key(0), (2, 8, 24, 6))
     labels = jax.random.randint(jax.random.key(1), (2, 8, 24), 0, K)
-    variables = model.init(jax.random.key(2), x)
+    variables = jax.jit(model.init)(jax.random.key(2), x)
     cfg = {"head_weights": (1.0, 1.0, 1.0, 1.0), "aux_terms": ("ce", "lovasz"),
            "dice_weight": 0.0, "boundary_weight": 0.0, "class_weights": None}  # fmt: skip
 
@@ -302,7 +302,7 @@ def test_loss_with_three_aux_heads_and_a_train_step():
         total, terms = losses.segmentation_loss(out, labels, cfg)
         return total, terms
 
-    (total, terms), grads = jax.value_and_grad(loss_fn, has_aux=True)(variables["params"])
+    (total, terms), grads = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))(variables["params"])
     assert {"main/total", "aux1/total", "aux2/total", "aux3/total"} <= set(terms)
     assert "aux4/total" not in terms
     want = sum(terms[f"{h}/total"] for h in ("main", "aux1", "aux2", "aux3"))

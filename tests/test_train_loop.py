@@ -14,6 +14,9 @@ from rangeformer_jax import checkpoint, train
 from rangeformer_jax import config as config_lib
 from rangeformer_jax.data import datasets, pipeline
 
+# The module's trained workdir is built once: on one xdist worker (--dist loadgroup).
+pytestmark = pytest.mark.xdist_group("train_loop")
+
 
 def loop_config(root, steps=4):
     c = demo.get_config("test")

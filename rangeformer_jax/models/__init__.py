@@ -94,12 +94,20 @@ def input_shape(data_config, batch: int = 1) -> tuple[int, int, int, int]:
 
 
 def init_variables(model, params_rng: jax.Array, dropout_rng: jax.Array, shape) -> dict:
-    """{"params", "batch_stats"} of `model` for inputs of `shape` (jittable, so that
+    """{"params", "batch_stats"} of `model` for inputs of `shape` (traceable, so that
     `jax.eval_shape` gives their structure without computing them)."""
-    variables = model.init(
-        {"params": params_rng, "dropout": dropout_rng}, jnp.zeros(shape, jnp.float32), train=False
-    )
-    return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+
+    def init(params_rng, dropout_rng):
+        variables = model.init(
+            {"params": params_rng, "dropout": dropout_rng},
+            jnp.zeros(shape, jnp.float32),
+            train=False,
+        )
+        return {"params": variables["params"], "batch_stats": variables.get("batch_stats", {})}
+
+    # Jitted even when called eagerly (a notebook, a test): run op by op, the init forward
+    # dispatches every layer's ops one at a time, several times slower than one compile.
+    return jax.jit(init)(params_rng, dropout_rng)
 
 
 def make_forward(model):

@@ -1,8 +1,9 @@
-"""A real training process killed with SIGKILL mid-run, once at an arbitrary point and
-once exactly while a checkpoint is being written (frozen with SIGSTOP the moment orbax's
-temporary directory appears, checked to be still unfinished, then killed): each restart
-resumes from the last complete checkpoint and ends with exactly the parameters of an
-uninterrupted run."""
+"""A real training process killed with SIGKILL exactly while a checkpoint is being
+written (frozen with SIGSTOP the moment orbax's temporary directory appears, checked to be
+still unfinished, then killed) after an earlier checkpoint completed: the restart ignores
+the half-written one, resumes from the last complete checkpoint and ends with exactly the
+parameters of an uninterrupted run. (A kill between two checkpoints is the easier case of
+the same: the in-flight step is lost and redone.)"""
 
 import os
 import pathlib
@@ -40,6 +41,10 @@ def _cmd(root, workdir, steps):
         "--config.train.tensorboard=False",
         "--config.ckpt.every_steps=1",
         "--config.eval.every_steps=0",
+        # the final validation only has to run: its cheapest form
+        "--config.eval.max_scans=1",
+        "--config.inference.num_sub=1",
+        "--config.inference.postprocess=none",
     ]
 
 
@@ -62,14 +67,6 @@ def _in_flight(workdir):
     """Orbax's temporary directories of checkpoints being written (renamed when complete)."""
     ckpt = workdir / "checkpoints"
     return [p for p in ckpt.iterdir() if "tmp" in p.name] if ckpt.exists() else []
-
-
-def _kill_at_step(proc, workdir, step, deadline):
-    while step not in _steps_done(workdir):
-        assert proc.poll() is None, "training ended before it could be killed"
-        assert time.time() < deadline
-        time.sleep(0.05)
-    proc.send_signal(signal.SIGKILL)
 
 
 def _kill_during_checkpoint_write(proc, workdir, deadline):
@@ -120,8 +117,9 @@ def uninterrupted(synthetic_root, tmp_path_factory):
     return full
 
 
-@pytest.mark.parametrize("when", ["after_step_3", "during_checkpoint_write"])
-def test_sigkill_then_resume_equals_uninterrupted(synthetic_root, uninterrupted, tmp_path, when):
+def test_sigkill_during_a_checkpoint_write_then_resume_equals_uninterrupted(
+    synthetic_root, uninterrupted, tmp_path
+):
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
         _cmd(synthetic_root, killed, STEPS),
@@ -132,11 +130,8 @@ def test_sigkill_then_resume_equals_uninterrupted(synthetic_root, uninterrupted,
     )
     deadline = time.time() + 600
     try:
-        if when == "after_step_3":
-            _kill_at_step(proc, killed, 3, deadline)
-        else:
-            caught = _kill_during_checkpoint_write(proc, killed, deadline)
-            assert caught and _in_flight(killed), "the kill did not land inside a write"
+        caught = _kill_during_checkpoint_write(proc, killed, deadline)
+        assert caught and _in_flight(killed), "the kill did not land inside a write"
     finally:
         if proc.poll() is None:
             proc.kill()
