@@ -225,9 +225,10 @@ def test_semantic_head_matches_concat_at_full_resolution():
         for i, (s, c) in enumerate(zip([1, 2, 4, 8], [8, 8, 12, 16], strict=True))
     ]
     head = SemanticHead(5, embed_dim=6)
-    variables = head.init(jax.random.key(0), feats, with_aux=True)
+    variables = jax.jit(lambda f: head.init(jax.random.key(0), f, with_aux=True))(feats)
     p = jax.tree.map(lambda a: a + 0.1 * _rand(3, a.shape), variables["params"])
-    logits, fused, aux = head.apply({**variables, "params": p}, feats, with_aux=True)
+    apply = jax.jit(lambda v, f: head.apply(v, f, with_aux=True))
+    logits, fused, aux = apply({**variables, "params": p}, feats)
     lin = lambda x, q: x @ np.asarray(q["kernel"], np.float64) + np.asarray(q["bias"], np.float64)
     up = lambda z: np.asarray(jax.image.resize(z, (2, 16, 32, z.shape[-1]), "bilinear"), np.float64)
     hs = [
@@ -274,13 +275,13 @@ def _naive_attention(p, x, heads, r):
 def test_efficient_attention_matches_naive_and_chunking_is_exact(impl):
     x = _rand(4, (2, 8, 12, 16))
     mod = EfficientAttention(16, 2, sr_ratio=2, implementation=impl)
-    params = mod.init(jax.random.key(0), x)["params"]
+    params = jax.jit(mod.init)(jax.random.key(0), x)["params"]
     params = jax.tree.map(lambda a: a + 0.05 * _rand(7, a.shape), params)
-    got = mod.apply({"params": params}, x)
+    got = jax.jit(mod.apply)({"params": params}, x)
     np.testing.assert_allclose(got, _naive_attention(params, x, 2, 2), atol=1e-4)
     # query chunking (24 tokens per chunk, 4 chunks) computes the same function and gradient
     chunked = EfficientAttention(16, 2, sr_ratio=2, query_chunk=24, implementation=impl)
-    np.testing.assert_allclose(chunked.apply({"params": params}, x), got, atol=1e-5)
+    np.testing.assert_allclose(jax.jit(chunked.apply)({"params": params}, x), got, atol=1e-5)
     g1 = jax.jit(jax.grad(lambda p: (mod.apply({"params": p}, x) ** 2).sum()))(params)
     g2 = jax.jit(jax.grad(lambda p: (chunked.apply({"params": p}, x) ** 2).sum()))(params)
     jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4), g1, g2)

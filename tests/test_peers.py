@@ -149,7 +149,8 @@ def _compare(network, activation, sizes):
 @pytest.mark.parametrize("activation", ["leaky_relu", "hardswish", "silu"])
 @pytest.mark.parametrize("network", ["fidnet", "cenet"])
 def test_parity_with_original(network, activation):
-    sizes = [(64, 512), (48, 360)]  # 48x360: not a power of two
+    # 48x360: not a power of two. The swapped activations change no shape: one size.
+    sizes = [(64, 512), (48, 360)] if activation == "leaky_relu" else [(48, 360)]
     worst = _compare(network, activation, sizes)
     print(network, activation, {k: f"{p:.1e}/{r:.1e}" for k, (p, r) in worst.items()})
 
@@ -224,11 +225,12 @@ def test_outputs_train_and_eval(network):
         {"name": network, "variant": "test", "num_classes": K, "activation": "SiLU"}
     )
     x = jax.random.normal(jax.random.key(0), (2, 13, 30, 6))
-    variables = model.init(jax.random.key(1), x)
-    out = model.apply(variables, x)
+    variables = jax.jit(model.init)(jax.random.key(1), x)
+    out = jax.jit(model.apply)(variables, x)
     assert out["logits"].shape == (2, 13, 30, K) and out["aux_logits"] == ()
     assert out["logits"].dtype == jnp.float32
-    out, upd = model.apply(variables, x, train=True, mutable=["batch_stats"])
+    train = jax.jit(lambda v, x: model.apply(v, x, train=True, mutable=["batch_stats"]))
+    out, upd = train(variables, x)
     assert [a.shape for a in out["aux_logits"]] == [(2, 13, 30, K)] * 3
     moved = jax.tree.map(
         lambda a, b: bool(jnp.any(a != b)), upd, {"batch_stats": variables["batch_stats"]}
