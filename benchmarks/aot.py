@@ -475,8 +475,10 @@ def schedule_bounds(results: list[dict]) -> list[str]:
 def _costed(results, target, n, network, setting):
     """(result with flops, factor, note) for a machine's bound: the train compile of
     ``target`` on ``n`` chips; for the H100 (whose deviceless compile reports no cost
-    analysis) a TPU compile's per-chip figures times its chip count (the whole batch 32,
-    on one chip), which the note says."""
+    analysis) a TPU compile's: preferably one chip's at the whole batch 32 (the program a
+    single GPU runs), else a slice's per-chip figures times its chip count (which counts
+    the replicated parameter and optimizer traffic once per chip: a looser bound); the
+    note says which."""
     train = [r for r in results if "error" not in r and r["mode"] == "train" and r["flops"]]
     train = [r for r in train if (r["network"], r["setting"]) == (network, setting)]
     for r in train:
@@ -484,9 +486,11 @@ def _costed(results, target, n, network, setting):
             return r, 1, ""
     if target != "h100":
         return None, 1, ""
-    for t, c in (("v4", 4), ("v5p", 4), ("v5e", 8), ("v4", 8), ("v5p", 8), ("v4", 1)):
+    for t, c in (("v4", 1), ("v5p", 1), ("v5e", 1), ("v4", 4), ("v5p", 4), ("v5e", 8)):
         for r in train:
             if (r["target"], r["chips"]) == (t, c):
+                if c == 1:
+                    return r, 1, f"flops and bytes of the {t} x1 compile (batch 32 on one chip)"
                 return r, c, f"flops and bytes of the {t} x{c} compile x {c} (batch 32)"
     return None, 1, ""
 

@@ -86,3 +86,16 @@ def test_custom_calls_are_read_from_stablehlo_and_hlo_text():
         "rangeformer_dwconv_dkernel",
         "xla_ffi_python_cpu_callback",
     ]
+
+
+def test_the_gpu_bound_prefers_a_one_chip_compile_of_the_whole_batch():
+    base = {"network": "rangeformer", "setting": "STR", "mode": "train", "image": "64x384"}
+    v4x4 = {**base, "target": "v4", "chips": 4, "flops": 3e12, "bytes_accessed": 160e9}
+    v4x1 = {**base, "target": "v4", "chips": 1, "flops": 11e12, "bytes_accessed": 480e9}
+    r, scale, via = aot._costed([v4x4], "h100", 1, "rangeformer", "STR")
+    assert (r, scale) == (v4x4, 4) and "x 4" in via
+    r, scale, via = aot._costed([v4x4, v4x1], "h100", 1, "rangeformer", "STR")
+    assert (r, scale) == (v4x1, 1) and "one chip" in via
+    assert aot._costed([v4x1], "v5e", 8, "rangeformer", "STR")[0] is None  # no stand-in
+    (line,) = [x for x in aot.schedule_bounds([v4x4, v4x1]) if "STR (64x384), one H100" in x]
+    assert ">= 143 ms/step (memory-bound)" in line  # 480 GB / 3.35 TB/s
