@@ -72,3 +72,12 @@ def synthetic_root(tmp_path_factory) -> pathlib.Path:
 jax.config.update("jax_compilation_cache_dir", str(REPO / ".pytest_cache" / "jax_cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The slow tests and the xdist groups (a shared trained workdir) first: on two
+    workers, the longest jobs scheduled first leave the least idle time at the end."""
+    heavy = lambda item: bool(
+        item.get_closest_marker("slow") or item.get_closest_marker("xdist_group")
+    )
+    items.sort(key=lambda item: not heavy(item))  # stable: file order otherwise

@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from benchmarks import device_check
 
 
+@pytest.mark.slow  # every section of the GPU check, compiled on the CPU
 def test_quick_run_writes_every_section(tmp_path, capsys):
     rc = device_check.main(["--quick", "--out", str(tmp_path)])
     res = json.loads((tmp_path / "device_check.json").read_text())

@@ -3,6 +3,7 @@ sequence 00, predict frame 2 with RangePost + kNN, write the submission file, re
 back and score it."""
 
 import numpy as np
+import pytest
 
 from configs import kitti
 from rangeformer_jax import evaluation, inference, metrics, train
@@ -10,6 +11,7 @@ from rangeformer_jax.data import labels as L
 from rangeformer_jax.data import semantic_kitti as sk
 
 
+@pytest.mark.slow  # trains, predicts and scores
 def test_train_predict_submit_score(kitti_root, tmp_path):
     c = kitti.get_config("test")
     c.data.root = str(kitti_root)

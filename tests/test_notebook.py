@@ -12,6 +12,7 @@ nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
 
 
+@pytest.mark.slow  # a kernel that trains and predicts
 def test_inference_notebook_runs(tmp_path):
     from jupyter_client.kernelspec import KernelSpecManager
 

@@ -56,6 +56,7 @@ def _run_mesh(config, model, tx, n_devices, batch, steps=1):
     return jax.device_get(state), jax.device_get(m)
 
 
+@pytest.mark.slow  # three compiles of the train step
 def test_one_device_equals_eight_devices_and_pmap(setup):
     config, model, tx = setup
     batch = fake_batch()
