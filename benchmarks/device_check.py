@@ -305,26 +305,13 @@ def bound_ms(compiled, measured_ms, peak=None) -> dict:
     return {"bound_ms": b, "x_bound": measured_ms / b if b > 0 and measured_ms else None}
 
 
-def _train_bound(a, name, width, views, step_ms) -> dict:
-    """The bound of the train step `measure` timed (compiled again from abstract inputs)."""
-    if chip() is None:
-        return {}
-    from benchmarks.train_throughput import step_config
-    from rangeformer_jax import train
-
-    c = step_config(a.variant, width, views, a.batch, *a.train_policy)
-    job = aot.Job("device", 1, "rangeformer", name, "train")
-    lowered, _ = aot.lower(job, c, train.make_mesh(c))
-    return bound_ms(lowered.compile(), step_ms)
-
-
 def train_step(a) -> dict:
     from benchmarks.train_throughput import measure
 
     rows = []
     dev = jax.devices()[0]
     for name, width, views in a.train_settings:
-        rate, total = measure(a.variant, width, views, a.batch, a.steps, *a.train_policy)
+        rate, total, compiled = measure(a.variant, width, views, a.batch, a.steps, *a.train_policy)
         step_ms = 1e3 * a.batch / rate
         try:
             stats = dev.memory_stats() or {}
@@ -341,7 +328,7 @@ def train_step(a) -> dict:
                 "step_gb_per_sample": None if total is None else total / 1e9 / a.batch,
                 "peak_gb_so_far": stats.get("peak_bytes_in_use", 0) / 1e9 or None,
                 "step_ms": step_ms,
-                **_train_bound(a, name, width, views, step_ms),
+                **bound_ms(compiled, step_ms),  # of the program just timed
             }
         )
         gc.collect()

@@ -50,6 +50,7 @@ def total_bytes(mem) -> int:
 
 
 def measure(variant, width, views, batch, steps, dtype, remat):
+    """(scans/s, the step's total bytes or None, the compiled step that was timed)."""
     c = step_config(variant, width, views, batch, dtype, remat)
     mesh = train.make_mesh(c)
     model = models.build(c.model)
@@ -72,7 +73,7 @@ def measure(variant, width, views, batch, steps, dtype, remat):
         carry["state"], m = compiled(carry["state"], b)  # donated: keep the new state
         jax.block_until_ready(m["loss"])
 
-    return batch / common.timed(one_step, steps).wall, total
+    return batch / common.timed(one_step, steps).wall, total, compiled
 
 
 def main(argv=None):
@@ -91,7 +92,7 @@ def main(argv=None):
     print("|---|---|---|---|---|")
     rows = {}
     for name, width, views in (("full width", 2048, 1), ("STR Z=5", 1920, 5)):
-        rate, mem = measure(a.variant, width, views, a.batch, a.steps, a.dtype, a.remat)
+        rate, mem, _ = measure(a.variant, width, views, a.batch, a.steps, a.dtype, a.remat)
         gb = mem / 1e9 if mem else float("nan")
         rows[name] = (rate, gb)
         print(f"| {name} | 64x{width // views} | {rate:.2f} | {gb:.2f} | {gb / a.batch:.2f} |")
