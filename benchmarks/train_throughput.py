@@ -1,17 +1,29 @@
-"""Train-step throughput and memory of the base model: full 64x2048 vs STR 64x384.
+"""Train-step throughput and memory of the base model (full 64x2048 vs STR 64x384), and
+the training loop's overhead over its compiled step.
 
     python benchmarks/train_throughput.py [--variant base] [--batch 1] [--steps 3]
+    python benchmarks/train_throughput.py --only loop [--loop-steps 50] [--rounds 2]
 
-Runs the real jitted train step (AdamW, all losses, main + aux heads) on whatever device
-is present and prints scans/s and the compiled step's memory (XLA memory analysis:
-arguments + temporaries, per sample). On a CPU the figures are for orientation only; on a
-GPU run it with --batch 8 or more. scans/s is the batch over the median step time after a
-warm-up step (`benchmarks/common.py`).
+Step: the real jitted train step (AdamW, all losses, main + aux heads) on whatever device
+is present: scans/s and the compiled step's memory (XLA memory analysis: arguments +
+temporaries, per sample). On a CPU the figures are for orientation only; on a GPU run it
+with --batch 8 or more. scans/s is the batch over the median step time after a warm-up
+step (`benchmarks/common.py`).
+
+Loop: `train.run_steps`, the loop `train_and_evaluate` runs (data pipeline, sharding and
+transfer, metrics read one step late, logging, checkpoints on the config's cadence),
+against the same compiled step called back to back on one batch already on the device,
+both over the same number of steps in one process, alternated `--rounds` times; at demo
+(configs/demo.py) and SemanticKITTI sample (configs/kitti.py:test, the shared scans)
+scale. Target: the loop within 3% of the step alone.
 """
 
 from __future__ import annotations
 
 import argparse
+import pathlib
+import tempfile
+import time
 
 import jax
 import numpy as np
@@ -21,7 +33,7 @@ try:
 except ModuleNotFoundError:  # run as `python benchmarks/train_throughput.py`
     import common
 
-from configs import kitti
+from configs import demo, kitti
 from rangeformer_jax import models, train
 
 
@@ -76,6 +88,53 @@ def measure(variant, width, views, batch, steps, dtype, remat):
     return batch / common.timed(one_step, steps).wall, total, compiled
 
 
+def loop_configs(loop_steps: int):
+    """(name, config) of the loop measurements: the demo as launched, and the kitti `test`
+    preset on the shared sample scans at the demo's batch and cadences, so the two differ
+    in data (synthetic vs real scans at 64x256) and model size only."""
+    d = demo.get_config()
+    k = kitti.get_config("test")
+    k.data.root = str(common.kitti_root())
+    k.optim.batch_size = d.optim.batch_size
+    for c in (d, k):
+        c.train.progress_bar = False
+        c.eval.every_steps = 0
+        # a checkpoint every `loop_steps` (the demo's cadence is every 50 steps)
+        c.ckpt.every_steps = loop_steps
+        c.train.log_every = d.train.log_every
+        c.train.num_steps = 100 * loop_steps  # the schedule's length; never reached
+    return [("demo (tiny, 32x256, batch 4)", d), ("kitti:test (test, 64x256, batch 4)", k)]
+
+
+def loop_overhead(config, loop_steps: int, rounds: int, workdir: pathlib.Path) -> dict:
+    """Seconds per step of the compiled step alone and of the whole loop, `rounds` times
+    each, alternated (the host's speed drifts: each ratio compares neighbours in time)."""
+    run = train.setup(config, workdir)
+    try:
+        batch, _ = train.DeviceBatches(run.loader, run.mesh, 0).__next__()
+        run.state, m = run.step_fn(run.state, batch)  # compiles; step 1
+        jax.block_until_ready(m)
+        alone, loop = [], []
+        for _ in range(rounds):
+            t0 = time.perf_counter()
+            for _ in range(loop_steps):
+                run.state, m = run.step_fn(run.state, batch)
+            jax.block_until_ready(m)
+            alone.append((time.perf_counter() - t0) / loop_steps)
+            # The loop from the state's step to the next multiple of loop_steps: one
+            # checkpoint at its end, as the cadence has it.
+            start = int(jax.device_get(run.state.step))
+            run.config.train.stop_at_step = (start // loop_steps + 1) * loop_steps
+            t0 = time.perf_counter()
+            train.run_steps(run, validate=None)
+            run.ckpt.wait()
+            loop.append((time.perf_counter() - t0) / (run.config.train.stop_at_step - start))
+    finally:
+        run.close()
+    ratios = [b / a for a, b in zip(alone, loop, strict=True)]
+    return {"alone_s": alone, "loop_s": loop, "ratio": float(np.median(ratios))}
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--variant", default="base")
@@ -83,7 +142,17 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--dtype", default="bfloat16" if jax.default_backend() == "gpu" else "float32")
     p.add_argument("--remat", action="store_true")
+    p.add_argument("--only", choices=("step", "loop"), default=None)
+    p.add_argument("--loop-steps", type=int, default=50)
+    p.add_argument("--rounds", type=int, default=2)
     a = p.parse_args(argv)
+    if a.only != "loop":
+        step_table(a)
+    if a.only != "step":
+        loop_table(a.loop_steps, a.rounds)
+
+
+def step_table(a):
     print(
         f"device: {jax.devices()[0].device_kind} ({jax.default_backend()}), variant {a.variant}, "
         f"batch {a.batch}, {a.dtype}, remat={a.remat}"
@@ -97,7 +166,27 @@ def main(argv=None):
         rows[name] = (rate, gb)
         print(f"| {name} | 64x{width // views} | {rate:.2f} | {gb:.2f} | {gb / a.batch:.2f} |")
     ratio = rows["STR Z=5"][1] / rows["full width"][1]
-    print(f"\nSTR step memory / full-width step memory: {ratio:.1%}")
+    print(f"\nSTR step memory / full-width step memory: {ratio:.1%}\n")
+
+
+def loop_table(loop_steps: int, rounds: int) -> list[dict]:
+    print(
+        f"training loop against its compiled step alone, {jax.default_backend()}, "
+        f"{loop_steps} steps per round, {rounds} rounds alternated (per-step seconds)"
+    )
+    print("| scale | step alone s | loop s | loop / step alone |")
+    print("|---|---|---|---|")
+    out = []
+    for name, config in loop_configs(loop_steps):
+        with tempfile.TemporaryDirectory() as tmp:
+            r = loop_overhead(config, loop_steps, rounds, pathlib.Path(tmp))
+        fmt = lambda xs: " / ".join(f"{x:.3f}" for x in xs)
+        print(f"| {name} | {fmt(r['alone_s'])} | {fmt(r['loop_s'])} | {r['ratio']:.3f} |")
+        out.append({"scale": name, **r})
+    worst = max(r["ratio"] for r in out)
+    verdict = "met" if worst <= 1.03 else "NOT met"
+    print(f"target: the loop within 3% of the step alone: {verdict} (worst {worst - 1:+.1%})")
+    return out
 
 
 if __name__ == "__main__":

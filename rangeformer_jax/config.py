@@ -171,6 +171,9 @@ def train_config() -> ml_collections.ConfigDict:
     c.progress_bar = True
     c.tensorboard = True
     c.stop_at_step = -1  # end this run early (checkpointed) at this step; -1 = off
+    # Sharded batches put on the devices ahead of the step that uses them (0: each batch
+    # is transferred just before its step).
+    c.prefetch_to_device = 2
     return c
 
 
@@ -325,6 +328,7 @@ _TYPES = [
     ("train.num_steps", int),
     ("train.num_epochs", int),
     ("train.seed", int),
+    ("train.prefetch_to_device", int),
     ("ckpt.every_steps", int),
     ("ckpt.keep", int),
     ("eval.every_steps", int),
@@ -371,6 +375,10 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
         raise ConfigError(
             f"config.optim.batch_size={config.optim.batch_size} is not divisible by the "
             f"{num_devices} devices of the data mesh axis"
+        )
+    if config.train.prefetch_to_device < 0:
+        raise ConfigError(
+            f"config.train.prefetch_to_device={config.train.prefetch_to_device} must be >= 0"
         )
     if config.eval.max_scans == 0 or config.eval.max_scans < -1:
         raise ConfigError(

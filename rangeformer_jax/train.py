@@ -17,6 +17,8 @@ gradient, an FFI call traced for every platform, carries no varying-axes type).
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import functools
 import json
 import logging
@@ -381,9 +383,31 @@ def _restore(ckpt, state, shardings, loader):
     return state
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
-    """Train, validate periodically and at the end, checkpoint, and resume from `workdir`
-    when restarted. Returns the final validation result (`evaluation.evaluate`)."""
+@dataclasses.dataclass
+class Run:
+    """A training run set up from its config and workdir, before its first step: what
+    `train_and_evaluate` runs, and what the throughput benchmark times piece by piece."""
+
+    config: ml_collections.ConfigDict
+    mesh: Mesh
+    loader: pipeline.TrainLoader
+    steps: int  # the run's total steps (schedule length)
+    model: Any
+    state: TrainState
+    shardings: Any
+    step_fn: Any  # the jitted (state, batch) -> (state, metrics)
+    ckpt: checkpoint.Checkpoints
+    mlog: MetricsLog
+
+    def close(self):
+        self.ckpt.wait()
+        self.ckpt.close()
+        self.mlog.close()
+
+
+def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
+    """Checks, data, model, optimizer, the sharded initial state and the jitted step of a
+    run in `workdir` (resumed from its latest checkpoint when there is one)."""
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     config, mesh = prepare(config, workdir)
@@ -402,67 +426,127 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
     state = _restore(ckpt, state, shardings, loader)
     step_fn = make_train_step(config, model, tx, mesh, shardings)
     mlog = MetricsLog(workdir, config.train.tensorboard)
+    return Run(config, mesh, loader, steps, model, state, shardings, step_fn, ckpt, mlog)
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> dict:
+    """Train, validate periodically and at the end, checkpoint, and resume from `workdir`
+    when restarted. Returns the final validation result (`evaluation.evaluate`)."""
+    run = setup(config, workdir)
     try:
-        last_eval = _loop(
-            config, state, step_fn, loader, mesh, ckpt, mlog, Validation(config, model), steps
-        )
+        last_eval = run_steps(run, Validation(run.config, run.model))
     finally:
-        ckpt.wait()
-        ckpt.close()
-        mlog.close()
+        run.close()
     if last_eval and jax.process_index() == 0:
         print(last_eval["table"])
-        evaluation.write(last_eval, workdir, "final_metrics")
+        evaluation.write(last_eval, pathlib.Path(workdir), "final_metrics")
     return last_eval
 
 
-def _loop(config, state, step_fn, loader, mesh, ckpt, mlog, validate, steps) -> dict:
-    """The steps from the state's to `steps` (or train.stop_at_step); the last validation."""
-    start = int(jax.device_get(state.step))
-    bar = _progress(config, start, steps)
+class DeviceBatches:
+    """The loader's batches sharded onto the mesh `size` steps ahead of their use, so that
+    a batch's host-to-device transfer overlaps the steps before it (flax's
+    `prefetch_to_device`, for global arrays). Each batch comes with the loader state taken
+    right after it was read: what a checkpoint of the step that consumes it must hold,
+    however far the loader has been read ahead since."""
+
+    def __init__(self, loader: pipeline.TrainLoader, mesh: Mesh, size: int):
+        self.loader, self.mesh, self.size = loader, mesh, int(size)
+        self._queue: collections.deque = collections.deque()
+
+    def _read(self):
+        batch = shard_batch(next(self.loader), self.mesh)
+        return batch, self.loader.get_state()
+
+    def __next__(self) -> tuple[dict[str, jax.Array], Any]:
+        out = self._queue.popleft() if self._queue else self._read()
+        while len(self._queue) < self.size:
+            self._queue.append(self._read())
+        return out
+
+
+class StepMetrics:
+    """Each step's metrics read on the host one step late: while the device runs step k+1,
+    step k's loss is checked (finite, or `NonFiniteLossError` naming step k), shown on the
+    progress bar and, every `train.log_every` steps, written to the metrics log.
+    `flush()` reads the pending step now: the loop calls it before it validates or
+    checkpoints a state, so no state from a non-finite loss is ever saved."""
+
+    def __init__(self, run: Run, start: int):
+        self.run = run
+        self.bar = _progress(run.config, start, run.steps)
+        self._pending: tuple[int, dict] | None = None
+        self._t0, self._since_log = time.perf_counter(), 0
+
+    def push(self, step: int, metrics: dict) -> None:
+        self.flush()
+        self._pending = (step, metrics)
+
+    def flush(self) -> None:
+        if self._pending is None:
+            return
+        (step, m), self._pending = self._pending, None
+        loss = float(m["loss"])
+        if not math.isfinite(loss):
+            ckpt = self.run.ckpt
+            raise NonFiniteLossError(
+                f"non-finite loss ({loss}) at step {step}; stopping. The last good "
+                f"checkpoint in {ckpt.directory} is intact (steps {ckpt.all_steps()})."
+            )
+        self._since_log += 1
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(loss=f"{loss:.3f}")
+        n, c = step + 1, self.run.config
+        if n % c.train.log_every == 0 or n == self.run.steps:
+            elapsed = max(time.perf_counter() - self._t0, 1e-9)
+            rate = self._since_log * c.optim.batch_size / elapsed
+            self.run.mlog.write(n, "train", {**jax.device_get(m), "scans_per_s": rate})
+            self._t0, self._since_log = time.perf_counter(), 0
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_steps(run: Run, validate) -> dict:
+    """The steps from the state's to `run.steps` (or train.stop_at_step): dispatch step k,
+    then read step k-1's metrics while it runs; validate (`validate(state, final)`, None:
+    never) and checkpoint on the configured cadence. Returns the last validation."""
+    c = run.config
+    start = int(jax.device_get(run.state.step))
+    batches = DeviceBatches(run.loader, run.mesh, c.train.prefetch_to_device)
+    metrics = StepMetrics(run, start)
     last_eval: dict = {}
-    t0, done_since_log = time.perf_counter(), 0
     try:
-        for step in range(start, steps):
-            state, m = step_fn(state, shard_batch(next(loader), mesh))
-            loss = float(m["loss"])
-            if not math.isfinite(loss):
-                raise NonFiniteLossError(
-                    f"non-finite loss ({loss}) at step {step}; stopping. The last good "
-                    f"checkpoint in {ckpt.directory} is intact (steps {ckpt.all_steps()})."
-                )
-            done_since_log += 1
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(loss=f"{loss:.3f}")
+        for step in range(start, run.steps):
+            batch, data_state = next(batches)
+            run.state, m = run.step_fn(run.state, batch)
+            metrics.push(step, m)
             n = step + 1
-            if n % config.train.log_every == 0 or n == steps:
-                rate = (
-                    done_since_log * config.optim.batch_size / max(time.perf_counter() - t0, 1e-9)
-                )
-                mlog.write(n, "train", {**jax.device_get(m), "scans_per_s": rate})
-                t0, done_since_log = time.perf_counter(), 0
-            every = config.eval.every_steps
-            is_eval = n == steps or (every > 0 and n % every == 0)
+            every = c.eval.every_steps
+            is_eval = validate is not None and (n == run.steps or (every > 0 and n % every == 0))
+            stop_here = n == c.train.stop_at_step
+            if not (is_eval or stop_here or n == run.steps or n % c.ckpt.every_steps == 0):
+                continue
+            metrics.flush()  # the state is about to be used: its loss first
             val_miou = None
             if is_eval:
                 try:
-                    last_eval = validate(state, final=n == steps)
+                    last_eval = validate(run.state, final=n == run.steps)
                 except Exception:
-                    ckpt.save(n, state, loader.get_state())  # keep the step's weights
+                    run.ckpt.save(n, run.state, data_state)  # keep the step's weights
                     raise
                 val_miou = last_eval["point_miou"]
-                mlog.write(n, "val", last_eval)
+                run.mlog.write(n, "val", last_eval)
                 log.info("step %d: validation point mIoU %.4f", n, val_miou)
-            stop_here = n == config.train.stop_at_step
-            if n == steps or n % config.ckpt.every_steps == 0 or is_eval or stop_here:
-                ckpt.save(n, state, loader.get_state(), val_miou)
+            run.ckpt.save(n, run.state, data_state, val_miou)
             if stop_here:
                 log.info("stopping at step %d (train.stop_at_step)", n)
                 break
+        metrics.flush()
     finally:
-        if bar is not None:
-            bar.close()
+        metrics.close()
     return last_eval
 
 

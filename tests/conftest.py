@@ -5,8 +5,12 @@ from __future__ import annotations
 import os
 import pathlib
 
+# XLA's legacy CPU loop emitters compile the tests' small programs in about half the time
+# of the fusion emitters (a train step of the test model: 10 s against 19 s), with no
+# effect on what a test checks: every comparison is between programs of the same flags.
 os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+    os.environ.get("XLA_FLAGS", "")
+    + " --xla_force_host_platform_device_count=8 --xla_cpu_use_fusion_emitters=false"
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
@@ -65,6 +69,52 @@ def synthetic_root(tmp_path_factory) -> pathlib.Path:
     root = tmp_path_factory.mktemp("synthetic")
     synthetic.write_dataset(root, sequences=["00", "01"], scans_per_sequence=[3, 2], seed=0)
     return root
+
+
+def trained_run_config(root):
+    """The run every test of "a trained model" reads: the `test` model at 16x64 on a
+    synthetic dataset, 4 steps of batch 2 on one device, checkpoints at steps 2 and 4, the
+    periodic validation (eval.during_training: one sub-cloud) at step 2 and the final one
+    (the inference group: RangePost over 2 sub-clouds x 2 STR views, kNN) at step 4."""
+    from configs import demo
+
+    c = demo.get_config("test")
+    c.data.root = str(root)
+    c.data.height, c.data.width = 16, 64
+    c.data.n_max = 140000
+    c.optim.batch_size = 2
+    c.mesh.data = 1  # one device: the multi-device step has its own test (test_train_step)
+    c.train.num_steps = 4
+    c.train.log_every = 1
+    c.train.progress_bar = False
+    c.ckpt.every_steps = 2
+    c.ckpt.async_save = True
+    c.eval.every_steps = 2
+    c.inference.num_sub = 2
+    c.inference.str_views = 2
+    c.inference.postprocess = "knn"
+    c.eval.predict_tta_votes = 1
+    c.eval.max_visualize = 1
+    return c
+
+
+@pytest.fixture(scope="session")
+def run_config():
+    """`trained_run_config`, for tests that train or resume a run of their own."""
+    return trained_run_config
+
+
+@pytest.fixture(scope="session")
+def trained_run(synthetic_root, tmp_path_factory):
+    """(config, workdir, final validation) of `trained_run_config` on `synthetic_root`,
+    trained once per worker; the test modules that use it share an xdist group, so it is
+    trained once per run. Tests leave its checkpoints and
+    metrics as they are (one that changes them works on a copy)."""
+    from rangeformer_jax import train
+
+    workdir = tmp_path_factory.mktemp("trained_run")
+    config = trained_run_config(synthetic_root)
+    return config, workdir, train.train_and_evaluate(config, workdir)
 
 
 # Tests compile the same small programs again and again (each train_and_evaluate builds

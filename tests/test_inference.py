@@ -1,9 +1,8 @@
 """Predictor (RangePost, STR stitching, TTA), the evaluator, eval / predict workdir modes.
 
-One module-scoped workdir (the `test` model, 16x64, 2 steps of batch 2 on one device:
-the 8-device batch-8 step of test_train_loop runs ~40 s a step on a loaded 2-core box)
-serves every test;
-all predictor calls use V = num_sub * str_views = 2 * 2 views of 16x32, one jitted shape.
+Every test reads the session's trained run (conftest.trained_run: the `test` model,
+16x64, 4 steps of batch 2 on one device); all predictor calls use V = num_sub * str_views
+= 2 * 2 views of 16x32, one jitted shape.
 """
 
 from __future__ import annotations
@@ -18,48 +17,35 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from configs import demo
-from rangeformer_jax import checkpoint, evaluation, inference, models, train
+from rangeformer_jax import checkpoint, evaluation, inference, models
 from rangeformer_jax.data import datasets
 from rangeformer_jax.data import labels as L
 from rangeformer_jax.data import nuscenes as nu
 from rangeformer_jax.data import projection as P
 from rangeformer_jax.data import semantic_kitti as sk
 
-# The module's trained workdir is built once: on one xdist worker (--dist loadgroup).
-pytestmark = pytest.mark.xdist_group("inference")
+# The session's trained run is built once: its modules share a worker (--dist loadgroup).
+pytestmark = pytest.mark.xdist_group("trained_run")
 
 C = L.SEMANTIC_KITTI.num_classes
 NUM_SUB, STR_VIEWS = 2, 2
 
 
-def make_config(root):
-    c = demo.get_config("test")
-    c.data.root = str(root)
-    c.data.height, c.data.width = 16, 64
-    c.data.n_max = 140000
-    c.mesh.data = 1
-    c.optim.batch_size = 2
-    c.train.num_steps = 2
-    c.train.log_every = 1
-    c.train.progress_bar = False
-    c.train.tensorboard = False
-    c.ckpt.every_steps = 1
-    c.eval.every_steps = 0
-    c.inference.num_sub = NUM_SUB
-    c.inference.str_views = STR_VIEWS
-    c.inference.postprocess = "knn"
-    c.eval.predict_tta_votes = 1
-    c.eval.max_visualize = 1
-    return c
+@pytest.fixture(scope="module")
+def trained(trained_run):
+    cfg, workdir, final = trained_run
+    assert (cfg.inference.num_sub, cfg.inference.str_views) == (NUM_SUB, STR_VIEWS)
+    return cfg, workdir, final
 
 
 @pytest.fixture(scope="module")
-def trained(synthetic_root, tmp_path_factory):
-    workdir = tmp_path_factory.mktemp("infer_workdir")
-    cfg = make_config(synthetic_root)
-    final = train.train_and_evaluate(cfg, workdir)
-    return cfg, workdir, final
+def best_steps(trained):
+    """The checkpoints with the best validation mIoU (steps 2 and 4 are validated)."""
+    _, workdir, _ = trained
+    lines = [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+    val = {x["step"]: x["point_miou"] for x in lines if x["split"] == "val"}
+    assert sorted(val) == [2, 4]
+    return {s for s in val if val[s] == max(val.values())}
 
 
 @pytest.fixture(scope="module")
@@ -73,10 +59,10 @@ def scan(synthetic_root):
     return sk.read_scan(synthetic_root / "sequences" / "01" / "velodyne" / "000000.bin")
 
 
-def test_predictor_from_workdir(trained, predictor, scan):
+def test_predictor_from_workdir(trained, best_steps, predictor, scan):
     cfg, workdir, _ = trained
-    assert predictor.step == 2  # the final step is the only one with a validation mIoU
-    variables, _, _ = checkpoint.restore_variables(workdir, step=2)
+    assert predictor.step in best_steps  # the default: the best validated checkpoint
+    variables, _, _ = checkpoint.restore_variables(workdir, step=predictor.step)
     for a, b in zip(_leaves(predictor.params), _leaves(variables["params"]), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert predictor.defaults.num_sub == NUM_SUB and predictor.defaults.postprocess == "knn"
@@ -91,8 +77,8 @@ def test_predictor_from_workdir(trained, predictor, scan):
         assert lab.shape == (n,) and lab.dtype == np.int32
         assert lab.min() >= 1 and lab.max() < C  # the ignore class is never predicted
     assert predictor.forward_fn()._cache_size() == 1  # one compiled shape for every N
-    assert inference.Predictor.from_workdir(workdir, step="latest").step == 2
-    assert inference.Predictor.from_workdir(workdir, step=1).step == 1
+    assert inference.Predictor.from_workdir(workdir, step="latest").step == 4
+    assert inference.Predictor.from_workdir(workdir, step=2).step == 2
     with pytest.raises(ValueError, match="step"):
         inference.Predictor.from_workdir(workdir, step="newest")
     with pytest.raises(ValueError, match="postprocess"):
@@ -213,7 +199,7 @@ def test_tta_identity_equals_no_tta(predictor, scan):
         assert np.all(np.abs(shift) <= 0.3 + 1e-6)
 
 
-def test_eval_mode_writes_json_and_table(trained, synthetic_root, capsys):
+def test_eval_mode_writes_json_and_table(trained, best_steps, synthetic_root, capsys):
     cfg, workdir, _ = trained
     res = evaluation.evaluate_workdir(cfg, workdir, visualize=True)
     captured = capsys.readouterr()
@@ -222,7 +208,7 @@ def test_eval_mode_writes_json_and_table(trained, synthetic_root, capsys):
     assert "eval settings: {" in captured.err and '"num_sub": 2' in captured.err
     saved = json.loads((workdir / "eval" / "seq01_knn.json").read_text())
     assert saved["num_scans"] == 2 and saved["settings"]["postprocess"] == "knn"
-    assert saved["settings"]["num_sub"] == NUM_SUB and saved["settings"]["step"] == 2
+    assert saved["settings"]["num_sub"] == NUM_SUB and saved["settings"]["step"] in best_steps
     assert 0.0 <= saved["point_miou"] <= 1.0 and saved["point_miou"] == res["point_miou"]
     # the confusion matrix counts every labelled point of the split exactly once
     n_labelled = n_points = 0
@@ -253,13 +239,15 @@ def test_predict_mode_files_one_uint32_per_point(trained, synthetic_root, tmp_pa
         assert np.all(raw >> 16 == 0)  # semantic model: no instance bits
 
 
-def test_predict_corrupted_scan_is_reported_and_skipped(trained, synthetic_root, tmp_path, capsys):
+def test_predict_corrupted_scan_is_reported_and_skipped(
+    trained, run_config, synthetic_root, tmp_path, capsys
+):
     cfg, workdir, _ = trained
     root = tmp_path / "data"
     shutil.copytree(synthetic_root / "sequences" / "01", root / "sequences" / "01")
     bad = root / "sequences" / "01" / "velodyne" / "000000.bin"
     bad.write_bytes(bad.read_bytes()[:1001])  # truncated mid-point
-    c = make_config(root)
+    c = run_config(root)
     out = tmp_path / "out"
     failures = inference.predict_workdir(c, workdir, out, split="val")
     assert len(failures) == 1 and str(bad) in failures[0]
@@ -294,9 +282,9 @@ def test_nuscenes_submission_layout(tmp_path):
         nu.write_prediction(tmp_path, "test", "t2", np.array([17]))
 
 
-def test_resolve_config_takes_the_model_from_the_workdir(trained):
+def test_resolve_config_takes_the_model_from_the_workdir(trained, run_config):
     cfg, workdir, _ = trained
-    c = make_config(pathlib.Path(cfg.data.root))
+    c = run_config(pathlib.Path(cfg.data.root))
     c.model.variant = "tiny"
     c.inference.postprocess = "nla"
     out = inference.resolve_config(c, workdir)
@@ -313,7 +301,7 @@ def test_final_training_validation_equals_eval_mode(trained):
     """One evaluator: the run's final validation (inference group as configured) and
     --mode=eval on the saved checkpoint with the same options give the same numbers."""
     cfg, workdir, final = trained
-    again = evaluation.evaluate_workdir(cfg, workdir, step=2)
+    again = evaluation.evaluate_workdir(cfg, workdir, step=4)
     assert final["settings"] == again["settings"]
     for key in ("point_miou", "point_miou_raw", "pixel_miou", "point_miou_present", "num_scans"):
         assert final[key] == again[key], key
@@ -341,13 +329,13 @@ def _panoptic_predictor(c):
     return inference.Predictor(model, params, variables["batch_stats"], c, num_sub=1, tta_votes=1)
 
 
-def test_evaluator_scores_what_eval_mode_predicts_panoptic(synthetic_root, tmp_path):
+def test_evaluator_scores_what_eval_mode_predicts_panoptic(run_config, synthetic_root, tmp_path):
     # An instance's points carry its majority class (Predictor.predict_panoptic), not each
     # point's own label. Scored against that prediction written as ground truth, every
     # class present is perfect.
     from rangeformer_jax import metrics
 
-    c = make_config(synthetic_root)
+    c = run_config(synthetic_root)
     pred = _panoptic_predictor(c)
     scan = datasets.get(c.data.dataset).scan_records(c.data, "val")[0].scan_path
     sem, inst = pred.predict_panoptic(sk.read_scan(scan))
@@ -367,10 +355,12 @@ def test_evaluator_scores_what_eval_mode_predicts_panoptic(synthetic_root, tmp_p
     assert got["point_miou_present"] == 1.0
 
 
-def test_panoptic_model_on_labels_without_instances(synthetic_root, monkeypatch, caplog):
+def test_panoptic_model_on_labels_without_instances(
+    run_config, synthetic_root, monkeypatch, caplog
+):
     # nuScenes lidarseg has no instances: a panoptic model gets its semantic scores and
     # no PQ (it used to raise TypeError in eval mode and score instances as 0 in training).
-    c = make_config(synthetic_root)
+    c = run_config(synthetic_root)
     pred = _panoptic_predictor(c)
     ds = datasets.get(c.data.dataset)
     semantic_only = lambda rec: {**ds.load(rec), "instance": None}

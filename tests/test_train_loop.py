@@ -5,7 +5,6 @@ import json
 
 import chex
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -14,30 +13,14 @@ from rangeformer_jax import checkpoint, train
 from rangeformer_jax import config as config_lib
 from rangeformer_jax.data import datasets, pipeline
 
-# The module's trained workdir is built once: on one xdist worker (--dist loadgroup).
-pytestmark = pytest.mark.xdist_group("train_loop")
-
-
-def loop_config(root, steps=4):
-    c = demo.get_config("test")
-    c.data.root = str(root)
-    c.data.height, c.data.width = 16, 64
-    c.data.n_max = 140000
-    c.optim.batch_size = 2
-    c.mesh.data = 1  # one device: the multi-device step has its own test (test_train_step)
-    c.train.num_steps = steps
-    c.train.log_every = 1
-    c.train.progress_bar = False
-    c.ckpt.every_steps = 2
-    c.ckpt.async_save = True
-    c.eval.every_steps = 2  # a periodic validation at step 2, the final one at step 4
-    return c
+# The session's trained run (conftest.trained_run) is built once: its modules share a
+# worker (--dist loadgroup).
+pytestmark = pytest.mark.xdist_group("trained_run")
 
 
 @pytest.fixture(scope="module")
-def uninterrupted(synthetic_root, tmp_path_factory):
-    workdir = tmp_path_factory.mktemp("full")
-    result = train.train_and_evaluate(loop_config(synthetic_root), workdir)
+def uninterrupted(trained_run):
+    _, workdir, result = trained_run
     return workdir, result
 
 
@@ -52,7 +35,7 @@ def test_train_and_evaluate_writes_metrics_and_checkpoints(uninterrupted):
     assert result["num_scans"] == 2 and result["point_miou"] == val[1]["point_miou"]
     # periodic validation: eval.during_training's cheaper options; the final one: the
     # inference group's (eval mode's) options, and each record says which
-    assert val[0]["settings"]["num_sub"] == 1 and val[1]["settings"]["num_sub"] == 3
+    assert val[0]["settings"]["num_sub"] == 1 and val[1]["settings"]["num_sub"] == 2
     assert result["settings"] == val[1]["settings"]
     assert (workdir / "final_metrics.txt").read_text().count("car") >= 1
     ckpts = sorted(int(p.name) for p in (workdir / "checkpoints").iterdir() if p.name.isdigit())
@@ -62,9 +45,9 @@ def test_train_and_evaluate_writes_metrics_and_checkpoints(uninterrupted):
     assert step == 4
 
 
-def test_interrupted_run_resumes_exactly(uninterrupted, synthetic_root, tmp_path):
+def test_interrupted_run_resumes_exactly(uninterrupted, run_config, synthetic_root, tmp_path):
     full_dir, _ = uninterrupted
-    c = loop_config(synthetic_root)
+    c = run_config(synthetic_root)
     c.train.stop_at_step = 2
     assert train.train_and_evaluate(c, tmp_path)["settings"]["num_sub"] == 1  # periodic
     c.train.stop_at_step = -1
@@ -80,27 +63,25 @@ def test_interrupted_run_resumes_exactly(uninterrupted, synthetic_root, tmp_path
 
 def _train_state(c, workdir):
     """The whole latest train state (optimizer included) of a workdir."""
-    from rangeformer_jax import models
-
-    model = models.build(c.model)
-    tx = train.make_optimizer(c, c.train.num_steps)
-    state, shardings = train.create_train_state(c, model, tx, train.make_mesh(c))
-    ckpt = checkpoint.Checkpoints(workdir / "checkpoints", async_save=False)
-    try:
-        return ckpt.restore(jax.tree.map(train._abstract, state, shardings))[0]
-    finally:
-        ckpt.close()
+    return _checkpoint(c, workdir)[0]
 
 
-def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(synthetic_root, tmp_path, monkeypatch):
-    step_fn = train.train_step
+def test_non_finite_loss_stops_and_keeps_the_last_checkpoint(
+    run_config, synthetic_root, tmp_path, monkeypatch
+):
+    # A scan that reads as NaN makes the third step's loss (0-based step 2) non-finite;
+    # the step itself is the run's own program (no recompile).
+    next_batch, calls = pipeline.TrainLoader.__next__, []
 
-    def nan_at_step_2(state, batch, **kw):  # the third step (0-based step counter)
-        new, m = step_fn(state, batch, **kw)
-        return new, {**m, "loss": jnp.where(state.step == 2, jnp.nan, m["loss"])}
+    def nan_in_the_third_batch(self):
+        batch = next_batch(self)
+        calls.append(1)
+        if len(calls) == 3:
+            batch = {**batch, "range_image": np.full_like(batch["range_image"], np.nan)}
+        return batch
 
-    monkeypatch.setattr(train, "train_step", nan_at_step_2)
-    c = loop_config(synthetic_root)
+    monkeypatch.setattr(pipeline.TrainLoader, "__next__", nan_in_the_third_batch)
+    c = run_config(synthetic_root)
     c.eval.every_steps = 0
     with pytest.raises(train.NonFiniteLossError, match="at step 2"):
         train.train_and_evaluate(c, tmp_path)
@@ -126,13 +107,13 @@ def test_other_processes_wait_for_the_generated_dataset(tmp_path):
     assert datasets.prepare_root(d, tmp_path, process_index=1).root == str(tmp_path / "synthetic")
 
 
-def test_missing_dataset_root_fails_at_once(tmp_path):
-    c = loop_config(tmp_path / "no_such_dataset")
+def test_missing_dataset_root_fails_at_once(run_config, tmp_path):
+    c = run_config(tmp_path / "no_such_dataset")
     with pytest.raises(Exception, match=r"no_such_dataset.*--config.data.root.*configs/demo.py"):
         train.train_and_evaluate(c, tmp_path / "work")
 
 
-def test_unlabelled_validation_split_fails_before_training(synthetic_root, tmp_path):
+def test_unlabelled_validation_split_fails_before_training(run_config, synthetic_root, tmp_path):
     import shutil
 
     root = tmp_path / "data"
@@ -141,7 +122,7 @@ def test_unlabelled_validation_split_fails_before_training(synthetic_root, tmp_p
         synthetic_root / "sequences" / "01" / "velodyne", root / "sequences" / "01" / "velodyne"
     )
     with pytest.raises(pipeline.DataError, match=r"split 'val' .* no label files"):
-        train.train_and_evaluate(loop_config(root), tmp_path / "work")
+        train.train_and_evaluate(run_config(root), tmp_path / "work")
     assert not list((tmp_path / "work").glob("checkpoints/*"))  # not a step was run
 
 
@@ -214,3 +195,104 @@ def test_options_that_default_to_none_can_be_set_from_the_command_line():
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "('nla', 2, (0, 10), (1, 2), None)"
+
+
+def test_the_loop_equals_a_synchronous_loop_bit_for_bit(
+    uninterrupted, run_config, synthetic_root, tmp_path
+):
+    # The reference is the plain loop, written out here: fetch, shard, step, read the loss.
+    full_dir, _ = uninterrupted
+    c = run_config(synthetic_root)
+    run = train.setup(c, tmp_path)
+    losses, data_states = [], []
+    try:
+        for _ in range(c.train.num_steps):
+            batch = train.shard_batch(next(run.loader), run.mesh)
+            run.state, m = run.step_fn(run.state, batch)
+            losses.append(float(m["loss"]))
+            data_states.append(run.loader.get_state())
+        reference = jax.device_get(run.state)
+    finally:
+        run.close()
+    lines = [json.loads(x) for x in (full_dir / "metrics.jsonl").read_text().splitlines()]
+    assert [x["loss"] for x in lines if x["split"] == "train"] == losses
+    for step in (2, 4):  # each checkpoint: the state and the loader position of its step
+        state, data_state = _checkpoint(c, full_dir, step)
+        assert data_state == data_states[step - 1]
+        if step == 4:
+            chex.assert_trees_all_equal(jax.device_get(state.params), reference.params)
+            chex.assert_trees_all_equal(jax.device_get(state.opt_state), reference.opt_state)
+
+
+class _LossProbe:
+    """A step's loss that records when the host reads it."""
+
+    def __init__(self, value, step, events):
+        self.value, self.step, self.events = value, step, events
+
+    def __float__(self):
+        self.events.append(("read", self.step))
+        return float(self.value)
+
+
+def test_the_loop_dispatches_the_next_step_before_reading_a_loss(
+    run_config, synthetic_root, tmp_path
+):
+    c = run_config(synthetic_root)
+    c.eval.every_steps = 0
+    c.train.tensorboard = False
+    run = train.setup(c, tmp_path)
+    events, step_fn, save = [], run.step_fn, run.ckpt.save
+
+    def recorded_step(state, batch):
+        k = sum(e[0] == "dispatch" for e in events)
+        events.append(("dispatch", k))
+        state, m = step_fn(state, batch)
+        return state, {**m, "loss": _LossProbe(m["loss"], k, events)}
+
+    def recorded_save(step, *args, **kw):
+        events.append(("save", step))
+        return save(step, *args, **kw)
+
+    run.step_fn, run.ckpt.save = recorded_step, recorded_save
+    try:
+        train.run_steps(run, validate=None)
+    finally:
+        run.close()
+    # Step k's loss is read after step k + 1 is dispatched, except before a checkpoint
+    # (every 2 steps here), which waits for its own step's loss to be read and finite.
+    assert events == [
+        ("dispatch", 0), ("dispatch", 1), ("read", 0), ("read", 1), ("save", 2),
+        ("dispatch", 2), ("dispatch", 3), ("read", 2), ("read", 3), ("save", 4),
+    ]  # fmt: skip
+
+
+def test_device_batches_carry_the_loader_state_of_their_own_batch(run_config, synthetic_root):
+    c = run_config(synthetic_root)
+    mesh = train.make_mesh(c)
+    reference = pipeline.make_train_loader(c.data, c.optim.batch_size, seed=0)
+    ahead = train.DeviceBatches(
+        pipeline.make_train_loader(c.data, c.optim.batch_size, seed=0), mesh, size=2
+    )
+    for _ in range(3):
+        expected = next(reference)
+        batch, state = next(ahead)
+        assert len(ahead._queue) == 2  # two batches on the devices ahead of this one
+        np.testing.assert_array_equal(np.asarray(batch["range_image"]), expected["range_image"])
+        assert state == reference.get_state()
+
+
+def _checkpoint(c, workdir, step=None):
+    """(train state, loader state) of a workdir's checkpoint `step` (None: the latest)."""
+    from rangeformer_jax import models
+
+    model = models.build(c.model)
+    tx = train.make_optimizer(c, c.train.num_steps)
+    state, shardings = train.create_train_state(c, model, tx, train.make_mesh(c))
+    ckpt = checkpoint.Checkpoints(workdir / "checkpoints", async_save=False)
+    try:
+        abstract = jax.tree.map(train._abstract, state, shardings)
+        restored, data_state, _ = ckpt.restore(abstract, step)
+        return restored, data_state
+    finally:
+        ckpt.close()
