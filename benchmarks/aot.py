@@ -353,6 +353,13 @@ def job_env(target: str) -> dict:
     return env
 
 
+def _env(job: Job) -> dict:
+    env = job_env(job.target)
+    if job.quick:  # the smoke compile: XLA's least optimisation effort (about 20% faster)
+        env.setdefault("JAX_EXEC_TIME_OPTIMIZATION_EFFORT", "-1")
+    return env
+
+
 def run_job(job: Job, python: str, timeout: float) -> dict:
     """Compile ``job`` in a fresh process of ``python``; its result dict."""
     spec = json.dumps(dataclasses.asdict(job))
@@ -360,7 +367,7 @@ def run_job(job: Job, python: str, timeout: float) -> dict:
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(
-            cmd, cwd=common.REPO, env=job_env(job.target), capture_output=True, text=True,
+            cmd, cwd=common.REPO, env=_env(job), capture_output=True, text=True,
             timeout=timeout,
         )  # fmt: skip
     except subprocess.TimeoutExpired:

@@ -5,12 +5,12 @@ from __future__ import annotations
 import os
 import pathlib
 
-# XLA's legacy CPU loop emitters compile the tests' small programs in about half the time
-# of the fusion emitters (a train step of the test model: 10 s against 19 s), with no
-# effect on what a test checks: every comparison is between programs of the same flags.
+# XLA's legacy CPU emitters compile the tests' small programs in about half the time of
+# the fusion emitters (the test model's train step: 10 s against 19 s); what the tests
+# check does not depend on the emitter. Subprocesses that set XLA_FLAGS add these.
+TEST_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
 os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "")
-    + " --xla_force_host_platform_device_count=8 --xla_cpu_use_fusion_emitters=false"
+    os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count=8 {TEST_XLA_FLAGS}"
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 

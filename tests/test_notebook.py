@@ -6,7 +6,7 @@ import os
 import sys
 
 import pytest
-from conftest import REPO
+from conftest import REPO, TEST_XLA_FLAGS
 
 nbformat = pytest.importorskip("nbformat")
 nbclient = pytest.importorskip("nbclient")
@@ -31,7 +31,7 @@ def test_inference_notebook_runs(tmp_path):
         "JAX_DISABLE_MOST_OPTIMIZATIONS": "1",
         "JAX_COMPILATION_CACHE_DIR": str(REPO / ".pytest_cache" / "jax_cache"),
         "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.2",
-        "XLA_FLAGS": "",  # one CPU device in the kernel
+        "XLA_FLAGS": TEST_XLA_FLAGS,  # one CPU device in the kernel
         "TMPDIR": str(tmp_path),
     }
     old = {k: os.environ.get(k) for k in env}

@@ -14,6 +14,10 @@ from configs import kitti
 from rangeformer_jax import config as config_lib
 from rangeformer_jax import models, train
 
+# One worker runs the module in order: the 8-device step compiled by the first test is a
+# compilation-cache hit for test_train_step_compiles_once.
+pytestmark = pytest.mark.xdist_group("train_step")
+
 
 def small_config():
     c = kitti.get_config("test")

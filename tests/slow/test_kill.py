@@ -2,8 +2,10 @@
 written (frozen with SIGSTOP the moment orbax's temporary directory appears, checked to be
 still unfinished, then killed) after an earlier checkpoint completed: the restart ignores
 the half-written one, resumes from the last complete checkpoint and ends with exactly the
-parameters of an uninterrupted run. (A kill between two checkpoints is the easier case of
-the same: the in-flight step is lost and redone.)"""
+parameters of an uninterrupted run: the session's trained run (conftest.trained_run), the
+same model, data and steps with other checkpoint and validation cadences, which change no
+step. (A kill between two checkpoints is the easier case of the same: the in-flight step
+is lost and redone.)"""
 
 import os
 import pathlib
@@ -15,11 +17,13 @@ import time
 import chex
 import jax
 import pytest
+from conftest import TEST_XLA_FLAGS
 
 from rangeformer_jax import checkpoint
 
-pytestmark = pytest.mark.slow
-STEPS = 6
+# On the trained run's worker: it is the uninterrupted reference, and its compiled
+# programs are compilation-cache hits for the subprocesses.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("trained_run")]
 REPO = pathlib.Path(__file__).resolve().parents[2]
 
 
@@ -50,7 +54,7 @@ def _cmd(root, workdir, steps):
 
 def _env():
     env = dict(os.environ)
-    env["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=8 {TEST_XLA_FLAGS}"
     env["JAX_PLATFORMS"] = "cpu"
     env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
     env["JAX_COMPILATION_CACHE_DIR"] = str(REPO / ".pytest_cache" / "jax_cache")
@@ -103,26 +107,14 @@ def _resume_and_compare(synthetic_root, full, killed, steps):
     chex.assert_trees_all_equal(jax.device_get(a), jax.device_get(b))
 
 
-@pytest.fixture(scope="module")
-def uninterrupted(synthetic_root, tmp_path_factory):
-    full = tmp_path_factory.mktemp("full")
-    subprocess.run(
-        _cmd(synthetic_root, full, STEPS),
-        cwd=REPO,
-        env=_env(),
-        check=True,
-        capture_output=True,
-        timeout=600,
-    )
-    return full
-
-
 def test_sigkill_during_a_checkpoint_write_then_resume_equals_uninterrupted(
-    synthetic_root, uninterrupted, tmp_path
+    synthetic_root, trained_run, tmp_path
 ):
+    config, uninterrupted, _ = trained_run
+    steps = config.train.num_steps
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
-        _cmd(synthetic_root, killed, STEPS),
+        _cmd(synthetic_root, killed, steps),
         cwd=REPO,
         env=_env(),
         stdout=subprocess.DEVNULL,
@@ -137,5 +129,5 @@ def test_sigkill_during_a_checkpoint_write_then_resume_equals_uninterrupted(
             proc.kill()
         proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
-    assert max(_steps_done(killed), default=0) < STEPS  # it really was interrupted
-    _resume_and_compare(synthetic_root, uninterrupted, killed, STEPS)
+    assert max(_steps_done(killed), default=0) < steps  # it really was interrupted
+    _resume_and_compare(synthetic_root, uninterrupted, killed, steps)
