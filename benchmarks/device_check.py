@@ -28,6 +28,9 @@ the others, the rest skipped once ``--budget-s`` is spent:
 4. ``grad``: parameter gradients of the ``tiny`` model at 64x512, GPU ("highest") vs CPU.
 5. ``peers``: FIDNet and CENet (ours) against their PyTorch originals on the same GPU at
    64x2048, batch 1: forward and forward+backward (benchmarks/peers.py).
+6. ``loop``: the training loop (``train.run_steps``: data, transfer, metrics, logging,
+   checkpoints) against its compiled step alone, the demo's config, 50 steps x 3 rounds
+   alternated (target: within 3%).
 
 Writes ``DIR/device_check.json`` (every figure, written again after each section, so a
 run that is cut off keeps what it measured) and ``DIR/device_check.md`` (the summary that
@@ -335,7 +338,24 @@ def train_step(a) -> dict:
     return {"rows": rows, "target_gb_per_sample": 2.5}
 
 
-# In order of what a short lease must not miss: correctness, then the memory target.
+def loop(a) -> dict:
+    """The training loop (`train.run_steps`) against its compiled step alone on this device:
+    the demo's config (synthetic scenes, generated into a temporary folder)."""
+    import tempfile
+
+    from benchmarks.train_throughput import loop_configs, loop_overhead
+
+    _, config = loop_configs(a.loop_steps)[0]
+    if a.quick:  # the test model on small images and few scans
+        config.model.variant = "test"
+        config.data.height, config.data.width = 16, 64
+        config.data.synthetic_scans = (4, 1)
+        config.optim.batch_size = 2
+    with tempfile.TemporaryDirectory() as tmp:
+        r = loop_overhead(config, a.loop_steps, a.loop_rounds, pathlib.Path(tmp))
+    return {**r, "loop_steps": a.loop_steps, "target_ratio": 1.03}
+
+
 def peer_networks(a) -> dict:
     """FIDNet and CENet (ours, jax's device) against the PyTorch originals on the same
     device (torch's CUDA when jax is on a GPU), forward and forward+backward."""
@@ -358,6 +378,7 @@ SECTIONS = {
     "forward": forward,
     "grad": grad,
     "peers": peer_networks,
+    "loop": loop,
 }
 
 
@@ -415,6 +436,15 @@ def summary(res: dict) -> str:
                     for row in r["rows"]
                 ],
             )  # fmt: skip
+        elif name == "loop":
+            lines.append(
+                f"loop / step alone over {r['loop_steps']} steps: {r['ratio']:.3f} (target <= "
+                f"{r['target_ratio']}); step alone "
+                + ", ".join(f"{1e3 * x:.1f}" for x in r["alone_s"])
+                + " ms; loop "
+                + ", ".join(f"{1e3 * x:.1f}" for x in r["loop_s"])
+                + " ms"
+            )
         elif name == "train":
             lines += _table(
                 ("setting", "image", "batch", "scans/s", "step GB/sample", "peak GB so far",
@@ -455,12 +485,14 @@ def main(argv=None) -> int:
         # float32 without remat: on a CPU the bf16 + remat step compiles three times longer
         a.train_policy = ("float32", False)
         a.peer_size = (16, 64)
+        a.loop_steps, a.loop_rounds = 2, 1
     else:
         a.variant, a.grad_variant, a.parity_size = "base", "tiny", (64, 512)
         a.speed_sizes, a.reps, a.batch, a.steps = [(64, 2048), (64, 384)], 10, 32, 3
         a.train_settings = [("STR Z=5", 1920, 5), ("full width", 2048, 1)]
         a.train_policy = ("bfloat16", True)  # the paper-scale configs' dtype and remat
         a.peer_size = (64, 2048)
+        a.loop_steps, a.loop_rounds = 50, 3
     names = [n for n in a.only.split(",") if n] or list(SECTIONS)
     bad = [n for n in names if n not in SECTIONS]
     if bad:

@@ -192,11 +192,14 @@ BENCHES = (
     ),
     Bench(
         "train_throughput",
-        "Train-step throughput",
+        "Train-step throughput and the training loop's overhead",
         (),
-        ("--variant", "tiny", "--steps", "2"),
+        ("--variant", "tiny", "--steps", "2", "--loop-steps", "2", "--rounds", "1"),
         "The real jitted train step (AdamW, all losses, main + aux heads) on the device "
-        "present: scans/s and the compiled step's memory per sample, full 64x2048 vs STR 64x384.",
+        "present: scans/s and the compiled step's memory per sample, full 64x2048 vs STR "
+        "64x384. Then `train.run_steps` (data, transfer, metrics, logging, checkpoints on "
+        "their cadence) against the same compiled step alone, at demo and kitti:test scale. "
+        "Target: the loop within 3% of the step alone.",
     ),
     Bench(
         "peers",

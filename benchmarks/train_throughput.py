@@ -97,6 +97,7 @@ def loop_configs(loop_steps: int):
     k.data.root = str(common.kitti_root())
     k.optim.batch_size = d.optim.batch_size
     for c in (d, k):
+        c.mesh.data = 1  # one device, as the demo runs on a CPU or one GPU
         c.train.progress_bar = False
         c.eval.every_steps = 0
         # a checkpoint every `loop_steps` (the demo's cadence is every 50 steps)
@@ -111,7 +112,7 @@ def loop_overhead(config, loop_steps: int, rounds: int, workdir: pathlib.Path) -
     each, alternated (the host's speed drifts: each ratio compares neighbours in time)."""
     run = train.setup(config, workdir)
     try:
-        batch, _ = train.DeviceBatches(run.loader, run.mesh, 0).__next__()
+        batch, _ = next(train.DeviceBatches(run.loader, run.mesh, 0))
         run.state, m = run.step_fn(run.state, batch)  # compiles; step 1
         jax.block_until_ready(m)
         alone, loop = [], []

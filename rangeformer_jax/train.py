@@ -98,8 +98,14 @@ def create_train_state(config, model, tx, mesh: Mesh) -> tuple[TrainState, Any]:
     init = functools.partial(init_state, model, tx, shape=models.input_shape(config.data))
     abstract = jax.eval_shape(init, rng)
     shardings = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec()), abstract)
-    state = jax.jit(init, out_shardings=shardings)(rng)
-    return state, shardings
+    lowered = jax.jit(init, out_shardings=shardings).lower(rng)
+    return lowered.compile(compiler_options=RUN_ONCE_OPTIONS)(rng), shardings
+
+
+# A program that runs once (the initialisation) is compiled with XLA's least optimisation:
+# its compile, not its run, is what costs (the tiny model's init on a 2-core CPU: 25 s of
+# compiling at the default level).
+RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 # ----------------------------------------------------------------------------- optimizer

@@ -236,8 +236,10 @@ class _LossProbe:
 
 
 def test_the_loop_dispatches_the_next_step_before_reading_a_loss(
-    run_config, synthetic_root, tmp_path
+    run_config, synthetic_root, tmp_path, monkeypatch
 ):
+    # ... and the step is traced and compiled once for all its batches.
+    monkeypatch.setattr(train, "train_step", chex.assert_max_traces(train.train_step, n=1))
     c = run_config(synthetic_root)
     c.eval.every_steps = 0
     c.train.tensorboard = False
@@ -265,6 +267,7 @@ def test_the_loop_dispatches_the_next_step_before_reading_a_loss(
         ("dispatch", 0), ("dispatch", 1), ("read", 0), ("read", 1), ("save", 2),
         ("dispatch", 2), ("dispatch", 3), ("read", 2), ("read", 3), ("save", 4),
     ]  # fmt: skip
+    assert step_fn._cache_size() == 1
 
 
 def test_device_batches_carry_the_loader_state_of_their_own_batch(run_config, synthetic_root):

@@ -1,5 +1,6 @@
 """The train step: 1 device == 8 devices (sharded jit) == 8 devices (pmap), compiled once,
-OneCycle shape, optimizer masks, config validation."""
+OneCycle shape, optimizer masks, config validation. (That the step compiles once over
+batches is checked by test_train_loop's dispatch test, on the shared run's program.)"""
 
 import functools
 
@@ -13,10 +14,6 @@ import pytest
 from configs import kitti
 from rangeformer_jax import config as config_lib
 from rangeformer_jax import models, train
-
-# One worker runs the module in order: the 8-device step compiled by the first test is a
-# compilation-cache hit for test_train_step_compiles_once.
-pytestmark = pytest.mark.xdist_group("train_step")
 
 
 def small_config():
@@ -90,20 +87,6 @@ def test_one_device_equals_eight_devices_and_pmap(setup):
     # the step changed the parameters (a step that did nothing would also be "equal")
     delta = jax.tree.map(lambda a, b: np.abs(a - b).max(), s1.params, state0.params)
     assert max(jax.tree.leaves(delta)) > 1e-4
-
-
-def test_train_step_compiles_once(setup, monkeypatch):
-    config, model, tx = setup
-    monkeypatch.setattr(train, "train_step", chex.assert_max_traces(train.train_step, n=1))
-    config2 = config.copy_and_resolve_references()
-    mesh = train.make_mesh(config2)
-    state, shardings = train.create_train_state(config2, model, tx, mesh)
-    step = train.make_train_step(config2, model, tx, mesh, shardings)
-    losses = []
-    for i in range(4):
-        state, m = step(state, train.shard_batch(fake_batch(seed=i), mesh))
-        losses.append(float(m["loss"]))
-    assert int(state.step) == 4 and all(np.isfinite(losses))
 
 
 def test_onecycle_schedule_shape():
