@@ -341,22 +341,18 @@ def gpu_python() -> str | None:
     return path if pathlib.Path(path).is_file() else None
 
 
-def job_env(target: str) -> dict:
-    """The subprocess environment of a target: jax's runtime on the CPU, libtpu quiet."""
+def job_env(job: Job) -> dict:
+    """The subprocess environment of a job: jax's runtime on the CPU, libtpu quiet; a
+    quick (smoke) compile at XLA's least optimisation effort (about 20% faster)."""
     env = dict(os.environ)
-    if target == "h100":
+    if job.quick:
+        env.setdefault("JAX_EXEC_TIME_OPTIMIZATION_EFFORT", "-1")
+    if job.target == "h100":
         env.pop("JAX_PLATFORMS", None)  # the CUDA plugin must load (gpu_memory.py)
         return env
     env["JAX_PLATFORMS"] = "cpu"  # libtpu still loads for the topology, not as a backend
     for k, v in TPU_ENV.items():
-        env.setdefault(k, v[target] if isinstance(v, dict) else v)
-    return env
-
-
-def _env(job: Job) -> dict:
-    env = job_env(job.target)
-    if job.quick:  # the smoke compile: XLA's least optimisation effort (about 20% faster)
-        env.setdefault("JAX_EXEC_TIME_OPTIMIZATION_EFFORT", "-1")
+        env.setdefault(k, v[job.target] if isinstance(v, dict) else v)
     return env
 
 
@@ -367,7 +363,7 @@ def run_job(job: Job, python: str, timeout: float) -> dict:
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(
-            cmd, cwd=common.REPO, env=_env(job), capture_output=True, text=True,
+            cmd, cwd=common.REPO, env=job_env(job), capture_output=True, text=True,
             timeout=timeout,
         )  # fmt: skip
     except subprocess.TimeoutExpired:

@@ -343,7 +343,7 @@ def loop(a) -> dict:
     the demo's config (synthetic scenes, generated into a temporary folder)."""
     import tempfile
 
-    from benchmarks.train_throughput import loop_configs, loop_overhead
+    from benchmarks.train_throughput import LOOP_TARGET_RATIO, loop_configs, loop_overhead
 
     _, config = loop_configs(a.loop_steps)[0]
     if a.quick:  # the test model on small images and few scans
@@ -353,7 +353,7 @@ def loop(a) -> dict:
         config.optim.batch_size = 2
     with tempfile.TemporaryDirectory() as tmp:
         r = loop_overhead(config, a.loop_steps, a.loop_rounds, pathlib.Path(tmp))
-    return {**r, "loop_steps": a.loop_steps, "target_ratio": 1.03}
+    return {**r, "loop_steps": a.loop_steps, "target_ratio": LOOP_TARGET_RATIO}
 
 
 def peer_networks(a) -> dict:

@@ -88,6 +88,9 @@ def measure(variant, width, views, batch, steps, dtype, remat):
     return batch / common.timed(one_step, steps).wall, total, compiled
 
 
+LOOP_TARGET_RATIO = 1.03  # the loop's time per step over the step alone's, at most
+
+
 def loop_configs(loop_steps: int):
     """(name, config) of the loop measurements: the demo as launched, and the kitti `test`
     preset on the shared sample scans at the demo's batch and cadences, so the two differ
@@ -112,7 +115,7 @@ def loop_overhead(config, loop_steps: int, rounds: int, workdir: pathlib.Path) -
     each, alternated (the host's speed drifts: each ratio compares neighbours in time)."""
     run = train.setup(config, workdir)
     try:
-        batch, _ = next(train.DeviceBatches(run.loader, run.mesh, 0))
+        batch = train.shard_batch(next(run.loader), run.mesh)
         run.state, m = run.step_fn(run.state, batch)  # compiles; step 1
         jax.block_until_ready(m)
         alone, loop = [], []
@@ -185,7 +188,7 @@ def loop_table(loop_steps: int, rounds: int) -> list[dict]:
         print(f"| {name} | {fmt(r['alone_s'])} | {fmt(r['loop_s'])} | {r['ratio']:.3f} |")
         out.append({"scale": name, **r})
     worst = max(r["ratio"] for r in out)
-    verdict = "met" if worst <= 1.03 else "NOT met"
+    verdict = "met" if worst <= LOOP_TARGET_RATIO else "NOT met"
     print(f"target: the loop within 3% of the step alone: {verdict} (worst {worst - 1:+.1%})")
     return out
 

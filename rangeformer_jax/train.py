@@ -550,7 +550,6 @@ def run_steps(run: Run, validate) -> dict:
             if stop_here:
                 log.info("stopping at step %d (train.stop_at_step)", n)
                 break
-        metrics.flush()
     finally:
         metrics.close()
     return last_eval
