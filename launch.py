@@ -139,4 +139,7 @@ def run(f) -> int:
 
 
 if __name__ == "__main__":
+    from rangeformer_jax.data import allocator
+
+    allocator.reexec_with_hugepages()
     app.run(main, flags_parser=parse_flags)

@@ -34,6 +34,9 @@ def run_config(network: str, range_aug: bool, steps: int, root: pathlib.Path | N
     from configs import demo
 
     c = demo.get_config("tiny")
+    # The batch and peak of the recorded ablation (the demo's before it moved to batch 2).
+    c.optim.batch_size = 4
+    c.optim.learning_rate = 2e-3
     c.model.name = network
     for key, value in NETWORKS[network].items():
         c.model[key] = value

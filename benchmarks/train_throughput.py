@@ -107,7 +107,8 @@ def loop_configs(loop_steps: int):
         c.ckpt.every_steps = loop_steps
         c.train.log_every = d.train.log_every
         c.train.num_steps = 100 * loop_steps  # the schedule's length; never reached
-    return [("demo (tiny, 32x256, batch 4)", d), ("kitti:test (test, 64x256, batch 4)", k)]
+    b = d.optim.batch_size
+    return [(f"demo (tiny, 32x256, batch {b})", d), (f"kitti:test (test, 64x256, batch {b})", k)]
 
 
 def loop_overhead(config, loop_steps: int, rounds: int, workdir: pathlib.Path) -> dict:

@@ -4,7 +4,8 @@ r"""The embedded default: synthetic LiDAR scenes, tiny model, CPU, no download.
 
 Generates SemanticKITTI-format synthetic scans into WORKDIR/synthetic (sequence 00 to
 train, 01 to validate; rangeformer_jax/data/synthetic/), then trains the tiny model at
-32x256 and reports the validation mIoU. Meant to finish in under 10 minutes on 2 cores.
+32x256 and reports the validation mIoU. Meant to finish within 5 minutes on 2 cores
+(BENCHMARKS.md, "Demo run").
 """
 
 from configs import default
@@ -38,9 +39,11 @@ def get_config(arg: str | None = None):
     # (measured over 8 training records), normalised to mean 1; ignore weighs 0.
     c.loss.class_weights = None  # the string default cannot take a tuple directly
     c.loss.class_weights = SYNTHETIC_CLASS_WEIGHTS
-    c.optim.batch_size = 4
-    c.optim.learning_rate = 2e-3
-    c.train.num_steps = 240
+    # Batch 2 for 270 steps at a higher peak: above batch 4 x 240 steps at lr 2e-3 (53.8%
+    # vs 52.9%) in about half its time (BENCHMARKS.md, "Demo run").
+    c.optim.batch_size = 2
+    c.optim.learning_rate = 4e-3
+    c.train.num_steps = 270
     c.train.log_every = 10
-    c.ckpt.every_steps = 50
+    c.ckpt.every_steps = 90
     return c

@@ -145,10 +145,17 @@ def lovasz_softmax_from_probs(
     weights of the Jaccard loss (I = g − cumsum(fg), U = g + cumsum(1 − fg),
     J = 1 − I/U, discrete differences). Mean over classes with g > 0; 0 if none.
 
-    Fixed shapes: every class sorts all B·H·W pixels (one batched ``lax.sort`` over
-    [C−1, N]); ignored pixels get sort key +2 (errors live in [0, 1]) so they land
-    after every valid pixel, where J is already 1 and their weight is exactly 0.
-    probs [B,H,W,C], labels [B,H,W].
+    Fixed shapes: every class sorts all B·H·W pixels, ignored ones last (their weight is
+    exactly 0: J is already 1 there). probs [B,H,W,C], labels [B,H,W].
+
+    One key per pixel: e ∈ [0, 1] is non-negative, so its float32 bits order as the
+    float does; shifted left by 2 they leave room for the pixel's code (ignored /
+    background / foreground) and still fit a uint32. A single-operand integer sort is
+    several times faster than a keyed float sort on CPU, and nothing differentiates
+    through it: each pixel takes the Jaccard weight of its rank, found by binary search
+    of its own key, as a constant, and the loss is <e, weight>. Pixels with equal keys
+    (equal error, same kind) share the mean of their ranks' weights, which sums to the
+    same loss as any order of them.
     """
     _check_pair(probs, labels, "lovasz probs")
     num_classes = probs.shape[-1]
@@ -159,19 +166,34 @@ def lovasz_softmax_from_probs(
     valid = _valid(lab, ignore_id)[None, :]
     fg = (lab[None, :] == jnp.asarray(classes)[:, None]) & valid  # [K, N]
     errors = jnp.abs(fg.astype(jnp.float32) - p)
-    keys = jnp.where(valid, -errors, 2.0)  # ascending sort of −e = descending e
-    # code: 0 ignored, 1 background, 2 foreground; travels with the key through the sort.
-    code = jnp.where(valid, 1 + fg.astype(jnp.int8), 0).astype(jnp.int8)
-    keys_sorted, code_sorted = jax.lax.sort((keys, code), dimension=1, num_keys=1)
-    e_sorted = jnp.where(code_sorted > 0, -keys_sorted, 0.0)
-    fg_sorted = (code_sorted == 2).astype(jnp.int32)
-    bg_sorted = (code_sorted == 1).astype(jnp.int32)
+    # Ascending order of key = descending error, foreground before background at equal
+    # error, ignored (key 2^32 − 1, above any valid key) last.
+    bits = jax.lax.bitcast_convert_type(jax.lax.stop_gradient(errors), jnp.uint32)
+    packed = (bits << 2) | jnp.where(fg, 2, 1).astype(jnp.uint32)
+    keys = jnp.where(valid, jnp.uint32(0xFFFFFFFE) - packed, jnp.uint32(0xFFFFFFFF))
+    keys_sorted = jax.lax.sort(keys, dimension=1)
+    code_sorted = jnp.uint32(0xFFFFFFFE) - keys_sorted  # & 3: 2 fg, 1 bg, 3 ignored
+    fg_sorted = ((code_sorted & 3) == 2).astype(jnp.int32)
+    bg_sorted = ((code_sorted & 3) == 1).astype(jnp.int32)
     gts = jnp.sum(fg_sorted, axis=1, keepdims=True)
     inter = (gts - jnp.cumsum(fg_sorted, axis=1)).astype(jnp.float32)
     union = (gts + jnp.cumsum(bg_sorted, axis=1)).astype(jnp.float32)
-    jac = 1.0 - _safe_div(inter, union)
-    grad = jnp.concatenate([jac[:, :1], jac[:, 1:] - jac[:, :-1]], axis=1)
-    per_class = jnp.sum(e_sorted * jax.lax.stop_gradient(grad), axis=1)
+    jac = 1.0 - _safe_div(inter, union)  # jac[i]: J after the first i + 1 pixels
+    # Pixels of one key hold ranks lo..hi-1; their weights telescope to
+    # jac[hi-1] − jac[lo-1] (jac[-1] = 0). hi by binary search of the pixel's key, lo
+    # as the start of the run of equal keys that ends at hi − 1.
+    hi = jax.vmap(lambda a, v: jnp.searchsorted(a, v, side="right"))(keys_sorted, keys)
+    ranks = jnp.arange(n, dtype=hi.dtype)
+    new_run = jnp.concatenate(
+        [jnp.ones_like(keys_sorted[:, :1], bool), keys_sorted[:, 1:] != keys_sorted[:, :-1]],
+        axis=1,
+    )
+    run_start = jax.lax.cummax(jnp.where(new_run, ranks, 0), axis=1)
+    lo = jnp.take_along_axis(run_start, jnp.maximum(hi - 1, 0), 1)
+    jac0 = jnp.concatenate([jnp.zeros_like(jac[:, :1]), jac], axis=1)  # jac0[i] = jac[i-1]
+    block = jnp.take_along_axis(jac0, hi, 1) - jnp.take_along_axis(jac0, lo, 1)
+    weight = jnp.where(valid, block / jnp.maximum(hi - lo, 1).astype(jnp.float32), 0.0)
+    per_class = jnp.sum(errors * jax.lax.stop_gradient(weight), axis=1)
     present = (gts[:, 0] > 0).astype(jnp.float32)
     return _safe_div(jnp.sum(per_class * present), jnp.sum(present))
 

@@ -13,6 +13,12 @@ os.environ["XLA_FLAGS"] = (
     os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count=8 {TEST_XLA_FLAGS}"
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# XLA's CPU runtime faults each step's temporaries in 4 KiB pages unless glibc asks for
+# huge pages (rangeformer_jax/data/allocator.py). xdist's workers and the tests'
+# subprocesses start after this and inherit it; launch.py re-runs itself instead.
+from rangeformer_jax.data import allocator  # noqa: E402
+
+os.environ.update(allocator.hugepage_environ() or {})
 
 import jax  # noqa: E402
 import pytest  # noqa: E402

@@ -170,6 +170,29 @@ def test_lovasz_gradient_matches_finite_differences_and_ignores_masked():
         assert g[idx] == pytest.approx(fd, abs=1e-3)
 
 
+def test_lovasz_gradient_at_tied_errors_is_shared_and_exact_along_the_tie():
+    """Pixels with equal errors of the same kind share one weight (the mean of their ranks'
+    weights), which makes the gradient exact along any move that keeps them tied."""
+    rng = np.random.default_rng(3)
+    labels = rng.integers(1, 3, size=(1, 2, 6)).astype(np.int32)
+    probs = rng.dirichlet(np.ones(3), size=(1, 2, 6))
+    labels[0, 1, :4], probs[0, 1, :4] = 1, probs[0, 0, 0]  # four copies of one pixel
+    labels[0, 0, 0] = 1
+    probs = probs.astype(np.float32)
+    f = lambda q: losses.lovasz_softmax_from_probs(q, jnp.asarray(labels))
+    g = np.asarray(jax.grad(f)(jnp.asarray(probs)))
+    tied = [(0, 0, 0), (0, 1, 0), (0, 1, 1), (0, 1, 2), (0, 1, 3)]
+    for c in (1, 2):
+        assert len({float(g[i + (c,)]) for i in tied}) == 1, g[..., c]
+    d = np.zeros_like(probs, np.float64)
+    for i in tied:
+        d[i + (1,)] = 1.0  # raise class 1's probability of all five together
+    h = 1e-3
+    p64 = probs.astype(np.float64)
+    fd = (_lovasz_brute(p64 + h * d, labels) - _lovasz_brute(p64 - h * d, labels)) / (2 * h)
+    assert float(np.sum(g * d)) == pytest.approx(fd, abs=1e-4)
+
+
 # ----------------------------------------------------------------------------- boundary
 
 

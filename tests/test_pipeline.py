@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import pathlib
+import subprocess
 import sys
 
 import numpy as np
@@ -121,6 +123,84 @@ def test_tune_allocator_is_idempotent():
     assert allocator.tune_allocator() == first == allocator.is_tuned()
     if sys.platform.startswith("linux") and os.environ.get("RANGEFORMER_MALLOC") != "default":
         assert first, "glibc mallopt should be reachable on Linux"
+
+
+@pytest.mark.parametrize(
+    "mode,environ,want",
+    [
+        ("always [madvise] never", {}, "glibc.malloc.hugetlb=1"),
+        ("always [madvise] never", {"GLIBC_TUNABLES": "a.b=1"}, "a.b=1:glibc.malloc.hugetlb=1"),
+        ("always [madvise] never", {"GLIBC_TUNABLES": "glibc.malloc.hugetlb=0"}, None),
+        ("always [madvise] never", {"RANGEFORMER_MALLOC": "default"}, None),
+        ("[always] madvise never", {}, None),  # huge pages without asking
+        ("always madvise [never]", {}, None),  # asking would change nothing
+        (None, {}, None),  # no such file: not a Linux with THP
+    ],
+)  # fmt: skip
+def test_hugepage_environ_adds_the_tunable_only_where_it_changes_something(
+    tmp_path, monkeypatch, mode, environ, want
+):
+    from rangeformer_jax.data import allocator
+
+    monkeypatch.setattr(sys, "platform", "linux")
+    mode_file = tmp_path / "enabled"
+    if mode is not None:
+        mode_file.write_text(mode + "\n")
+    got = allocator.hugepage_environ({"PATH": "/bin", **environ}, str(mode_file))
+    if want is None:
+        assert got is None
+    else:
+        assert got == {"PATH": "/bin", **environ, "GLIBC_TUNABLES": want}
+
+
+def _probe_huge_pages(tmp_path, env) -> list[str]:
+    """Lines printed by a script that re-runs itself as launch.py does, then mallocs and
+    touches 64 MiB (as XLA's CPU runtime allocates a step's temporaries: glibc malloc, not
+    numpy, which asks for huge pages itself) and reads that mapping's AnonHugePages."""
+    script = tmp_path / "probe.py"
+    script.write_text(
+        "import ctypes, os, sys\n"
+        "from rangeformer_jax.data import allocator\n"
+        "print('start', os.environ.get('GLIBC_TUNABLES'), flush=True)\n"
+        "allocator.reexec_with_hugepages()\n"
+        "libc = ctypes.CDLL('libc.so.6')\n"
+        "libc.malloc.restype, libc.malloc.argtypes = ctypes.c_void_p, [ctypes.c_size_t]\n"
+        "size = 64 * 2**20\n"
+        "ptr = libc.malloc(size)\n"
+        "ctypes.memset(ptr, 1, size)\n"
+        "huge, region = 0, False\n"
+        "for line in open('/proc/self/smaps'):\n"
+        "    head = line.split()\n"
+        "    if '-' in head[0] and len(head) > 4:\n"
+        "        lo, hi = (int(x, 16) for x in head[0].split('-'))\n"
+        "        region = lo <= ptr < hi\n"
+        "    elif region and head[0] == 'AnonHugePages:':\n"
+        "        huge = int(head[1])\n"
+        "print('end', os.environ.get('GLIBC_TUNABLES'), huge, sys.argv[1:])\n"
+    )
+    out = subprocess.run(
+        [sys.executable, str(script), "--flag=1"], env=env, capture_output=True, text=True,
+        timeout=120, cwd=pathlib.Path(__file__).resolve().parents[1],
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout.splitlines()
+
+
+def test_reexec_gives_large_buffers_huge_pages(tmp_path):
+    from rangeformer_jax.data import allocator
+
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", "RANGEFORMER_MALLOC")}
+    if allocator.hugepage_environ(env) is None:
+        pytest.skip("transparent huge pages are not in madvise mode here: nothing to ask for")
+    tunable = allocator.HUGEPAGE_TUNABLE
+    start, again, end = _probe_huge_pages(tmp_path, env)
+    assert (start, again) == ("start None", f"start {tunable}")  # ran twice, then on
+    word, tunables, huge_kb, argv = end.split(" ", 3)
+    assert (word, tunables, argv) == ("end", tunable, "['--flag=1']")
+    assert int(huge_kb) >= 32 * 1024, end  # most of the 64 MiB in 2 MiB pages
+    # Opted out: one run, and glibc maps the same buffer in 4 KiB pages.
+    start, end = _probe_huge_pages(tmp_path, {**env, "RANGEFORMER_MALLOC": "default"})
+    assert (start, end) == ("start None", "end None 0 ['--flag=1']")
 
 
 def test_iterator_state_restore_gives_identical_next_batches(synthetic_root):

@@ -12,6 +12,15 @@ The data loader calls `tune_allocator()` in every process that builds records (t
 main process and each grain worker); the benchmarks call it before timing ours and the
 peers' code alike. The cost is up to `trim_bytes` of freed memory kept by the process.
 Set `RANGEFORMER_MALLOC=default` to leave the allocator alone.
+
+XLA's CPU runtime has the same problem at a larger scale: each execution of a train
+step allocates its temporaries (hundreds of MB for the demo's tiny model), above the
+32 MiB that glibc lets the mmap threshold reach, so every step faults them in 4 KiB
+page by page (a quarter of the demo step's CPU time went to the kernel). glibc's
+`glibc.malloc.hugetlb=1` tunable makes malloc ask for transparent huge pages for such
+chunks, 512 times fewer faults; a tunable is read when the process starts, so
+`launch.py` re-runs itself once with it set (`reexec_with_hugepages`), before anything
+heavy is imported.
 """
 
 from __future__ import annotations
@@ -28,6 +37,9 @@ MMAP_BYTES = 32 * 2**20
 TRIM_BYTES = 256 * 2**20
 
 _state: dict[str, bool] = {}
+
+HUGEPAGE_TUNABLE = "glibc.malloc.hugetlb=1"
+_THP_MODE = "/sys/kernel/mm/transparent_hugepage/enabled"
 
 
 def tune_allocator(mmap_bytes: int = MMAP_BYTES, trim_bytes: int = TRIM_BYTES) -> bool:
@@ -56,3 +68,34 @@ def tune_allocator(mmap_bytes: int = MMAP_BYTES, trim_bytes: int = TRIM_BYTES) -
 def is_tuned() -> bool:
     """Whether `tune_allocator` has set the thresholds in this process."""
     return _state.get("tuned", False)
+
+
+def hugepage_environ(environ=None, thp_mode_file: str = _THP_MODE) -> dict | None:
+    """`environ` with glibc's huge-page tunable added, or None when it would change
+    nothing: not Linux, RANGEFORMER_MALLOC=default, already set, or transparent huge pages
+    off or given to every large mapping anyway (mode "never" / "always")."""
+    environ = dict(os.environ if environ is None else environ)
+    if not sys.platform.startswith("linux") or environ.get("RANGEFORMER_MALLOC") == "default":
+        return None
+    tunables = environ.get("GLIBC_TUNABLES", "")
+    if "glibc.malloc.hugetlb=" in tunables:
+        return None
+    try:
+        with open(thp_mode_file) as f:
+            mode = f.read()
+    except OSError:
+        return None
+    if "[madvise]" not in mode:
+        return None
+    environ["GLIBC_TUNABLES"] = ":".join(t for t in (tunables, HUGEPAGE_TUNABLE) if t)
+    return environ
+
+
+def reexec_with_hugepages() -> None:
+    """Replace this process by itself (same interpreter, flags and arguments) with the
+    huge-page tunable set; returns only when `hugepage_environ` says there is no need."""
+    environ = hugepage_environ()
+    if environ is not None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execve(sys.executable, [sys.executable, *sys.orig_argv[1:]], environ)
