@@ -14,13 +14,13 @@ Arguments as configs/kitti.py's (`:base`, `:tiny`, `:test` presets; variant=...,
 the three shared sample scans at CPU scale, full sample width, no STR).
 
 The recipe is CENet's (its senet-512.yml and trainer): SGD, momentum 0.9, weight decay 1e-4,
-peak lr 0.01 after 1 warm-up epoch, annealed to 1e-4 over 100 epochs, batch 6, no gradient
-clipping, Hardswish; every head (main + 3 auxiliary, weight 1 each: `train.lamda`) gets
-weighted CE + 1.5 Lovász + 1 boundary loss, class weights 1 / (f_c + 0.001); kNN
-post-processing with k=7, S=7, sigma=1, cutoff=2 m. Differences: CENet anneals with
-(restarting) cosine cycles, we with OneCycle's cosine (warm-up 1%, lr 4e-4 -> 0.01 ->
-1e-4); the paper's STR rows keep that recipe's epochs ("the same number of training
-epochs"), and apply RangeAug and RangePost.
+batch 6, 100 epochs, its cosine warm restarts stepped per batch (`schedule.name =
+"cosine_restarts"`: 1e-4 -> 0.01 linearly over the first epoch of each 50-epoch cycle, a
+half cosine back to 1e-4 over the rest, two cycles, gamma 1), no gradient clipping,
+Hardswish; every head (main + 3 auxiliary, weight 1 each: `train.lamda`) gets weighted
+CE + 1.5 Lovász + 1 boundary loss, class weights 1 / (f_c + 0.001); kNN post-processing
+with k=7, S=7, sigma=1, cutoff=2 m. The paper's STR rows keep that recipe's epochs ("the
+same number of training epochs"), and apply RangeAug and RangePost.
 """
 
 from configs import default, kitti
@@ -41,8 +41,9 @@ def peer_config(arg, network: str, activation: str, postprocess: str):
     o.name, o.learning_rate, o.momentum, o.weight_decay = "sgd", 0.01, 0.9, 1e-4
     o.batch_size, o.grad_clip = 6, 0.0
     c.train.num_epochs = 100
-    s.name, s.pct_start, s.div_factor, s.final_div_factor = "onecycle", 0.01, 25.0, 4.0
-    s.cycle_momentum = False
+    # senet-512.yml's "consine" group: min_lr, first_cycle, cycle, wup_epochs, gamma.
+    s.name, s.min_lr, s.first_cycle_epochs, s.cycle_mult = "cosine_restarts", 1e-4, 50.0, 1
+    s.warmup_epochs, s.gamma, s.cycle_momentum = 1.0, 1.0, False
     loss.ce_weight, loss.lovasz_weight, loss.boundary_weight, loss.dice_weight = 1, 1.5, 1, 0
     loss.head_weights = (1.0, 1.0, 1.0, 1.0)  # main + 3 auxiliary heads (lamda = 1)
     loss.aux_terms = ("ce", "lovasz", "boundary")

@@ -152,13 +152,22 @@ def optim_config() -> ml_collections.ConfigDict:
 def schedule_config() -> ml_collections.ConfigDict:
     """PyTorch's OneCycleLR defaults (the peers' schedule), momentum cycling included."""
     c = ml_collections.ConfigDict()
-    c.name = "onecycle"  # onecycle | constant
+    c.name = "onecycle"  # onecycle | cosine_restarts | warmup_decay | constant
     c.pct_start = 0.3
     c.div_factor = 25.0
     c.final_div_factor = 1e4
     c.cycle_momentum = True  # AdamW beta1 max -> base -> max (optim.b1 unused)
     c.base_momentum = 0.85
     c.max_momentum = 0.95
+    # cosine_restarts (CENet's CosineAnnealingWarmUpRestarts; peak optim.learning_rate):
+    c.min_lr = 1e-4  # the floor each cycle anneals to and warms up from
+    c.first_cycle_epochs = 50.0  # T_0
+    c.cycle_mult = 1  # T_mult: each cycle's length after the first
+    c.warmup_epochs = 1.0  # T_up, at the start of every cycle (warmup_decay: its ramp)
+    c.gamma = 1.0  # each cycle's peak is gamma times the last's
+    # warmup_decay (CENet's warmupLR, senet-512.yml's "decay" group): after the ramp,
+    # the lr falls by this factor per epoch, spread evenly over its steps.
+    c.lr_decay = 0.99
     return c
 
 
@@ -362,8 +371,18 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
         raise ConfigError(str(e)) from None
     if config.optim.name not in ("adamw", "sgd"):
         raise ConfigError(f"config.optim.name={config.optim.name!r}: choose adamw or sgd")
-    if config.schedule.name not in ("onecycle", "constant"):
-        raise ConfigError(f"config.schedule.name={config.schedule.name!r}: onecycle or constant")
+    names = ("onecycle", "cosine_restarts", "warmup_decay", "constant")
+    if config.schedule.name not in names:
+        raise ConfigError(f"config.schedule.name={config.schedule.name!r}: one of {names}")
+    s = config.schedule
+    if s.name == "cosine_restarts" and not (
+        s.first_cycle_epochs > s.warmup_epochs >= 0 and int(s.cycle_mult) == s.cycle_mult >= 1
+    ):
+        raise ConfigError(
+            "config.schedule: cosine_restarts needs first_cycle_epochs > warmup_epochs >= 0 and "
+            f"an integer cycle_mult >= 1 (got {s.first_cycle_epochs}, {s.warmup_epochs}, "
+            f"{s.cycle_mult})"
+        )
     if config.optim.batch_size <= 0:
         raise ConfigError("config.optim.batch_size must be positive")
     if num_devices is None:

@@ -130,13 +130,80 @@ def onecycle(total_steps: int, start: float, peak: float, end: float, pct_start:
     return schedule
 
 
-def learning_rate_schedule(config, total_steps: int) -> optax.Schedule:
-    """OneCycle (PyTorch's OneCycleLR: cosine up for pct_start of the steps, then down to
-    lr / div_factor / final_div_factor) or constant."""
+def cosine_warm_restarts(
+    total_steps: int, base: float, peak: float, t0: int, t_mult: int = 1, t_up: int = 0,
+    gamma: float = 1.0,
+):  # fmt: skip
+    """CENet's `CosineAnnealingWarmUpRestarts` stepped once per batch, the lr of update k
+    (k = 0, 1, ...): cycle i lasts T_i steps (T_0 = t0, T_{i+1} = (T_i - t_up) * t_mult +
+    t_up) with peak_i = peak * gamma^i; within it, at t steps from its start, the lr rises
+    linearly from base for t_up steps, lr = base + (peak_i - base) * t / t_up, then anneals
+    by a half cosine, lr = base + (peak_i - base) * (1 + cos(pi (t - t_up) / (T_i - t_up))) / 2.
+    Cycle starts are tabulated up to total_steps (the schedule's steps beyond it stay in the
+    last tabulated cycle)."""
+    if t0 <= 0 or t_mult < 1 or not 0 <= t_up < t0:
+        raise ValueError(
+            f"cosine restarts: need t0 > t_up >= 0, t_mult >= 1 ({t0}, {t_up}, {t_mult})"
+        )
+    starts, lengths = [0], [int(t0)]
+    while starts[-1] + lengths[-1] <= total_steps:
+        starts.append(starts[-1] + lengths[-1])
+        lengths.append((lengths[-1] - t_up) * t_mult + t_up)
+    starts_a = jnp.asarray(starts, jnp.int32)
+    lengths_a = jnp.asarray(lengths, jnp.float32)
+
+    def schedule(step):
+        k = jnp.asarray(step, jnp.int32)
+        i = jnp.searchsorted(starts_a, k, side="right") - 1
+        t = (k - starts_a[i]).astype(jnp.float32)
+        top = peak * jnp.power(jnp.float32(gamma), i.astype(jnp.float32))
+        rise = base + (top - base) * t / max(t_up, 1)
+        cos = jnp.cos(jnp.pi * (t - t_up) / (lengths_a[i] - t_up))
+        fall = base + (top - base) * (1.0 + cos) / 2.0
+        return jnp.where(t < t_up, rise, fall)
+
+    return schedule
+
+
+def warmup_decay(peak: float, warmup_steps: int, decay: float):
+    """CENet's `warmupLR` stepped once per batch, the lr of update k: a linear ramp
+    peak * (k + 1) / W for k < W (its CyclicLR from 0, stepped once more as it is built),
+    then peak * decay^(k - W) (W = max(warmup_steps, 1))."""
+    w = max(int(warmup_steps), 1)
+    # exp of a float64 log: decay^k with decay = 0.99^(1/steps_per_epoch) rounded to
+    # float32 first drifts by 3e-6 within a hundred steps.
+    log_decay = math.log(decay)
+
+    def schedule(step):
+        k = jnp.asarray(step, jnp.float32)
+        ramp = peak * (k + 1.0) / w
+        return jnp.where(k < w, ramp, peak * jnp.exp((k - w) * log_decay))
+
+    return schedule
+
+
+def learning_rate_schedule(
+    config, total_steps: int, steps_per_epoch: int | None = None
+) -> optax.Schedule:
+    """The lr of each update: OneCycle (PyTorch's OneCycleLR: cosine up for pct_start of
+    the steps, then down to lr / div_factor / final_div_factor), CENet's cosine warm
+    restarts (`cosine_warm_restarts`; optim.learning_rate is the peak, schedule.min_lr
+    the floor), CENet's warm-up then exponential decay (`warmup_decay`: schedule.lr_decay
+    per epoch) or constant. CENet's two count epochs: they need `steps_per_epoch`."""
     lr = float(config.optim.learning_rate)
     s = config.schedule
     if s.name == "constant":
         return optax.constant_schedule(lr)
+    if s.name in ("cosine_restarts", "warmup_decay") and not steps_per_epoch:
+        raise ValueError(f"schedule {s.name}: steps_per_epoch is needed")
+    n = int(steps_per_epoch or 1)
+    if s.name == "warmup_decay":
+        return warmup_decay(lr, int(s.warmup_epochs * n), float(s.lr_decay) ** (1.0 / n))
+    if s.name == "cosine_restarts":
+        return cosine_warm_restarts(
+            total_steps, float(s.min_lr), lr, int(s.first_cycle_epochs * n), int(s.cycle_mult),
+            int(s.warmup_epochs * n), float(s.gamma),
+        )  # fmt: skip
     initial = lr / float(s.div_factor)
     return onecycle(total_steps, initial, lr, initial / float(s.final_div_factor), s.pct_start)
 
@@ -156,11 +223,13 @@ def _decay_mask(params):
     return jax.tree.map(lambda p: p.ndim > 1, params)
 
 
-def make_optimizer(config, total_steps: int) -> optax.GradientTransformation:
-    """AdamW (or SGD for tests) with the schedule and global-norm clipping, as PyTorch's
-    AdamW / SGD + clip_grad_norm_ + OneCycleLR (beta1 cycled by default)."""
+def make_optimizer(
+    config, total_steps: int, steps_per_epoch: int | None = None
+) -> optax.GradientTransformation:
+    """AdamW (or SGD) with the schedule and global-norm clipping, as PyTorch's AdamW / SGD
+    + clip_grad_norm_ + the schedule (OneCycleLR with beta1 cycled by default)."""
     o = config.optim
-    sched = learning_rate_schedule(config, total_steps)
+    sched = learning_rate_schedule(config, total_steps, steps_per_epoch)
     if o.name == "adamw":
         b1 = momentum_schedule(config, total_steps)
         # mask is a function, not a hyperparameter: static, or inject_hyperparams would
@@ -424,7 +493,7 @@ def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
     # Fail now, not after the last step, when the validation split cannot be scored.
     evaluation.check_scorable(config.data, "val")
     model = models.build(config.model)
-    tx = make_optimizer(config, steps)
+    tx = make_optimizer(config, steps, loader.steps_per_epoch)
     state, shardings = create_train_state(config, model, tx, mesh)
     ckpt = checkpoint.Checkpoints(
         workdir / checkpoint.CHECKPOINT_DIR, config.ckpt.keep, config.ckpt.async_save

@@ -3,6 +3,7 @@ OneCycle shape, optimizer masks, config validation. (That the step compiles once
 batches is checked by test_train_loop's dispatch test, on the shared run's program.)"""
 
 import functools
+import pathlib
 
 import chex
 import jax
@@ -132,6 +133,124 @@ def test_onecycle_adamw_matches_pytorch_step_for_step(n):
         upd, state = tx.update({"kernel": jnp.asarray(g)}, state, params)
         params = optax.apply_updates(params, upd)
     np.testing.assert_allclose(params["kernel"], wt.detach().numpy(), rtol=1e-4, atol=1e-6)
+
+
+PEERS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "reference" / "peers"
+
+
+def _peer_module(name: str):
+    """A file of ../shared/reference/peers/cenet loaded by path (skips when absent)."""
+    import importlib.util
+
+    path = PEERS / "cenet" / name
+    if not path.exists():
+        pytest.skip(f"CENet's {name} not found at {path}")
+    spec = importlib.util.spec_from_file_location(f"cenet_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parity
+@pytest.mark.parametrize(
+    "epochs,steps_per_epoch,first,mult,warmup,gamma",
+    [
+        (100, 23, 50.0, 1, 1.0, 1.0),  # senet-512.yml: two 50-epoch cycles
+        (31, 7, 4.0, 2, 1.0, 0.5),  # growing cycles, decaying peaks
+        (12, 5, 3.0, 1, 0.0, 0.8),  # no warm-up
+        (9, 11, 2.0, 3, 0.4, 1.0),  # a warm-up of part of an epoch
+    ],
+)  # fmt: skip
+def test_cosine_restarts_equals_cenets_scheduler_at_every_step(
+    epochs, steps_per_epoch, first, mult, warmup, gamma
+):
+    """The lr of every update of a whole run against CENet's CosineAnnealingWarmUpRestarts
+    built as its trainer builds it (periods in batches) and stepped after every batch."""
+    torch = pytest.importorskip("torch")
+    cosine = _peer_module("cosine.py")
+    c = small_config()
+    c.optim.name, c.optim.learning_rate = "sgd", 0.01
+    s = c.schedule
+    s.name, s.min_lr, s.first_cycle_epochs, s.cycle_mult = "cosine_restarts", 1e-4, first, mult
+    s.warmup_epochs, s.gamma = warmup, gamma
+    n = epochs * steps_per_epoch
+    ours = jax.jit(jax.vmap(train.learning_rate_schedule(c, n, steps_per_epoch)))(jnp.arange(n))
+    w = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.SGD([w], lr=1e-4, momentum=0.9, weight_decay=1e-4)
+    sched = cosine.CosineAnnealingWarmUpRestarts(
+        opt, T_0=int(first * steps_per_epoch), T_mult=mult, eta_max=0.01,
+        T_up=int(warmup * steps_per_epoch), gamma=gamma,
+    )  # fmt: skip
+    theirs = []
+    for _ in range(n):
+        theirs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    np.testing.assert_allclose(np.asarray(ours), theirs, rtol=2e-6, atol=1e-9)
+    assert max(theirs) == pytest.approx(0.01)  # the peak is reached
+
+
+@pytest.mark.parametrize("name", ["kitti_cenet", "kitti_fidnet"])
+def test_peer_configs_take_senet_512s_schedule(name):
+    import importlib
+
+    yaml = pytest.importorskip("yaml")
+    path = PEERS / "cenet" / "senet-512.yml"
+    if not path.exists():
+        pytest.skip(f"CENet's senet-512.yml not found at {path}")
+    train_cfg = yaml.safe_load(path.read_text())["train"]
+    assert train_cfg["scheduler"] == "consine"
+    want = train_cfg["consine"]
+    c = importlib.import_module(f"configs.{name}").get_config(None)
+    s = c.schedule
+    got = dict(min_lr=s.min_lr, max_lr=c.optim.learning_rate, first_cycle=s.first_cycle_epochs,
+               cycle=s.cycle_mult, wup_epochs=s.warmup_epochs, gamma=s.gamma)  # fmt: skip
+    assert s.name == "cosine_restarts" and got == want
+    assert c.train.num_epochs == train_cfg["max_epochs"]
+    assert c.optim.momentum == train_cfg["momentum"]
+
+
+@pytest.mark.parity
+@pytest.mark.parametrize(
+    "epochs,steps_per_epoch,warmup,lr_decay",
+    [(6, 23, 1.0, 0.99), (5, 7, 0.5, 0.9), (4, 9, 0.0, 0.5), (3, 4, 2.0, 0.95)],
+)
+def test_warmup_decay_equals_cenets_scheduler_at_every_step(
+    epochs, steps_per_epoch, warmup, lr_decay
+):
+    """The lr of every update against CENet's warmupLR built as its trainer builds it
+    (warm-up in batches, decay lr_decay^(1 / steps_per_epoch)) and stepped every batch."""
+    torch = pytest.importorskip("torch")
+    warmup_lr = _peer_module("warmupLR.py")
+    c = small_config()
+    c.optim.name, c.optim.learning_rate = "sgd", 0.01
+    c.schedule.name, c.schedule.warmup_epochs, c.schedule.lr_decay = (
+        "warmup_decay",
+        warmup,
+        lr_decay,
+    )
+    n = epochs * steps_per_epoch
+    ours = jax.jit(jax.vmap(train.learning_rate_schedule(c, n, steps_per_epoch)))(jnp.arange(n))
+    w = torch.nn.Parameter(torch.zeros(1))
+    opt = torch.optim.SGD([w], lr=0.01, momentum=0.9, weight_decay=1e-4)
+    sched = warmup_lr.warmupLR(
+        opt, lr=0.01, warmup_steps=int(warmup * steps_per_epoch), momentum=0.9,
+        decay=lr_decay ** (1 / steps_per_epoch),
+    )  # fmt: skip
+    theirs = []
+    for _ in range(n):
+        theirs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    np.testing.assert_allclose(np.asarray(ours), theirs, rtol=2e-6, atol=1e-9)
+
+
+def test_cosine_restarts_needs_the_epoch_length():
+    c = small_config()
+    for name in ("cosine_restarts", "warmup_decay"):
+        c.schedule.name = name
+        with pytest.raises(ValueError, match="steps_per_epoch"):
+            train.learning_rate_schedule(c, 100)
 
 
 def test_sgd_weight_decay_is_coupled_like_torch():
