@@ -18,7 +18,8 @@ batch 6, 100 epochs, its cosine warm restarts stepped per batch (`schedule.name 
 "cosine_restarts"`: 1e-4 -> 0.01 linearly over the first epoch of each 50-epoch cycle, a
 half cosine back to 1e-4 over the rest, two cycles, gamma 1), no gradient clipping,
 Hardswish; every head (main + 3 auxiliary, weight 1 each: `train.lamda`) gets weighted
-CE + 1.5 Lovász + 1 boundary loss, class weights 1 / (f_c + 0.001); kNN post-processing
+CE + 1.5 Lovász + 1 boundary loss, the boundary term as CENet computes it
+(`loss.boundary_variant = "cenet"`), class weights 1 / (f_c + 0.001); kNN post-processing
 with k=7, S=7, sigma=1, cutoff=2 m. The paper's STR rows keep that recipe's epochs ("the
 same number of training epochs"), and apply RangeAug and RangePost.
 """
@@ -47,6 +48,7 @@ def peer_config(arg, network: str, activation: str, postprocess: str):
     loss.ce_weight, loss.lovasz_weight, loss.boundary_weight, loss.dice_weight = 1, 1.5, 1, 0
     loss.head_weights = (1.0, 1.0, 1.0, 1.0)  # main + 3 auxiliary heads (lamda = 1)
     loss.aux_terms = ("ce", "lovasz", "boundary")
+    loss.boundary_variant = "cenet"  # its boundary_loss.py, not Bokhovkin's as we define it
     i = c.inference
     i.postprocess = postprocess
     i.knn_k, i.knn_window, i.knn_sigma, i.knn_cutoff = 7, 7, 1.0, 2.0

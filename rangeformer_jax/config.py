@@ -131,6 +131,9 @@ def loss_config() -> ml_collections.ConfigDict:
     c.dice_smooth = 1.0
     c.boundary_theta0 = 3  # boundary F1 (Bokhovkin et al.): boundary width
     c.boundary_theta = 5  # and its extension
+    # bokhovkin: ours (losses.boundary_loss_from_probs: θ extension, ignored pixels and
+    # absent classes left out); cenet: CENet's (losses.cenet_boundary_loss_from_probs).
+    c.boundary_variant = "bokhovkin"
     c.heatmap_weight = 100.0  # panoptic losses (Panoptic-PolarNet weights)
     c.offset_weight = 10.0
     return c
@@ -371,6 +374,10 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
         raise ConfigError(str(e)) from None
     if config.optim.name not in ("adamw", "sgd"):
         raise ConfigError(f"config.optim.name={config.optim.name!r}: choose adamw or sgd")
+    if config.loss.boundary_variant not in ("bokhovkin", "cenet"):
+        raise ConfigError(
+            f"config.loss.boundary_variant={config.loss.boundary_variant!r}: bokhovkin or cenet"
+        )
     names = ("onecycle", "cosine_restarts", "warmup_decay", "constant")
     if config.schedule.name not in names:
         raise ConfigError(f"config.schedule.name={config.schedule.name!r}: one of {names}")

@@ -252,6 +252,29 @@ def boundary_loss_from_probs(
     return _safe_div(jnp.sum((1.0 - bf1[:, classes]) * has), jnp.sum(has))
 
 
+def cenet_boundary_loss_from_probs(
+    probs: jax.Array, labels: jax.Array, theta0: int = 3, num_classes: int | None = None
+) -> jax.Array:
+    """CENet's boundary loss (its ``boundary_loss.py``, what its trainer optimises): the
+    boundaries b(x) = maxpool_θ0(1 − x) − (1 − x) of the one-hot gt and of the
+    probabilities over every pixel and class, the ignore class included; no θ extension;
+    P = Σ b_p·b_g / (Σ b_p + ε), R = Σ b_p·b_g / (Σ b_g + ε), BF1 = 2PR / (P + R + ε),
+    ε = 1e-7; loss = mean(1 − BF1) over all (image, class) pairs, absent classes (BF1 0,
+    so 1 each) included. probs [B,H,W,C], labels [B,H,W]."""
+    _check_pair(probs, labels, "boundary probs")
+    if theta0 < 1 or theta0 % 2 == 0:
+        raise ValueError(f"boundary loss: theta0={theta0} must be odd and >= 1")
+    p = probs.astype(jnp.float32)
+    y = jax.nn.one_hot(labels, num_classes or p.shape[-1], dtype=jnp.float32)
+    gb = _maxpool(1.0 - y, theta0) - (1.0 - y)
+    pb = _maxpool(1.0 - p, theta0) - (1.0 - p)
+    eps, axes = 1e-7, (1, 2)
+    both = jnp.sum(pb * gb, axes)
+    prec = both / (jnp.sum(pb, axes) + eps)
+    rec = both / (jnp.sum(gb, axes) + eps)
+    return jnp.mean(1.0 - 2.0 * prec * rec / (prec + rec + eps))
+
+
 # --------------------------------------------------------------------------- config
 
 
@@ -310,7 +333,9 @@ def head_losses(
         out["dice"] = dice_loss_from_probs(probs, labels, cfg["dice_smooth"], ignore_id)
     if cfg["lovasz_weight"]:
         out["lovasz"] = lovasz_softmax_from_probs(probs, labels, ignore_id)
-    if cfg["boundary_weight"]:
+    if cfg["boundary_weight"] and cfg["boundary_variant"] == "cenet":
+        out["boundary"] = cenet_boundary_loss_from_probs(probs, labels, cfg["boundary_theta0"])
+    elif cfg["boundary_weight"]:
         out["boundary"] = boundary_loss_from_probs(
             probs, labels, cfg["boundary_theta0"], cfg["boundary_theta"], ignore_id
         )

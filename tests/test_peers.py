@@ -311,3 +311,71 @@ def test_loss_with_three_aux_heads_and_a_train_step():
     np.testing.assert_allclose(total, want, rtol=1e-6)
     assert float(jnp.abs(grads["aux_head3"]["kernel"]).max()) > 0
     assert losses.head_names(7)[-1] == "aux6"
+
+
+def _cenet_boundary_loss():
+    """CENet's BoundaryLoss, its file loaded as is; its one_hot asks for a CUDA eye, so the
+    module sees torch with `eye` on the CPU (everything else untouched)."""
+    torch = _torch()
+    pytest.importorskip("cv2", reason="CENet's boundary_loss.py imports cv2")
+    path = PEERS / "boundary_loss.py"
+    if not path.is_file():
+        pytest.skip(f"reference peers not found: {path}")
+    spec = importlib.util.spec_from_file_location("_peer_boundary_loss", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+
+    class CpuTorch:
+        def __getattr__(self, name):
+            return getattr(torch, name)
+
+        @staticmethod
+        def eye(*args, device=None, **kwargs):
+            return torch.eye(*args, **kwargs)
+
+    module.torch = CpuTorch()
+    return module.BoundaryLoss()
+
+
+@pytest.mark.parity
+@pytest.mark.parametrize("seed", range(3))
+def test_cenet_boundary_variant_equals_cenets_value_and_gradient(seed):
+    """loss.boundary_variant="cenet" against CENet's boundary_loss.py on the same softmax
+    outputs (2 x 32 x 64, 20 classes, ignored pixels and absent classes included): value
+    and gradient with respect to the probabilities."""
+    from rangeformer_jax import losses
+
+    torch = _torch()
+    bd = _cenet_boundary_loss()
+    rng = np.random.default_rng(seed)
+    labels = rng.integers(0, 12, size=(2, 32, 64)).astype(np.int64)  # classes 12-19 absent
+    labels[:, :8] = 0  # an ignored band
+    probs = jax.nn.softmax(jnp.asarray(rng.normal(size=(2, 32, 64, K)), jnp.float32), -1)
+    probs = np.asarray(probs)
+    pt = torch.tensor(probs.transpose(0, 3, 1, 2), requires_grad=True)
+    want = bd(pt, torch.tensor(labels))
+    want.backward()
+    f = lambda p: losses.cenet_boundary_loss_from_probs(p, jnp.asarray(labels, jnp.int32))
+    got, grad = jax.value_and_grad(f)(jnp.asarray(probs))
+    np.testing.assert_allclose(float(got), float(want.detach()), rtol=1e-6)
+    g_theirs = pt.grad.numpy().transpose(0, 2, 3, 1)
+    np.testing.assert_allclose(np.asarray(grad), g_theirs, rtol=1e-4, atol=1e-9)
+    # ours (Bokhovkin's, the RangeFormer default) is a different function of the same input
+    ours = losses.boundary_loss_from_probs(jnp.asarray(probs), jnp.asarray(labels, jnp.int32))
+    assert abs(float(ours) - float(want.detach())) > 1e-3
+
+
+def test_boundary_variant_is_chosen_by_the_config():
+    from rangeformer_jax import losses
+
+    rng = np.random.default_rng(0)
+    logits = jnp.asarray(rng.normal(size=(1, 8, 16, K)), jnp.float32)
+    labels = jnp.asarray(rng.integers(0, K, size=(1, 8, 16)), jnp.int32)
+    probs = jax.nn.softmax(logits, -1)
+    only = {"ce_weight": 0.0, "dice_weight": 0.0, "lovasz_weight": 0.0}
+    for variant, fn in [
+        ("bokhovkin", losses.boundary_loss_from_probs),
+        ("cenet", losses.cenet_boundary_loss_from_probs),
+    ]:
+        got = losses.head_losses(logits, labels, {**only, "boundary_variant": variant})
+        assert float(got["boundary"]) == pytest.approx(float(fn(probs, labels)), rel=1e-6)
