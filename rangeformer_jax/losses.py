@@ -253,7 +253,7 @@ def boundary_loss_from_probs(
 
 
 def cenet_boundary_loss_from_probs(
-    probs: jax.Array, labels: jax.Array, theta0: int = 3, num_classes: int | None = None
+    probs: jax.Array, labels: jax.Array, theta0: int = 3
 ) -> jax.Array:
     """CENet's boundary loss (its ``boundary_loss.py``, what its trainer optimises): the
     boundaries b(x) = maxpool_θ0(1 − x) − (1 − x) of the one-hot gt and of the
@@ -265,7 +265,7 @@ def cenet_boundary_loss_from_probs(
     if theta0 < 1 or theta0 % 2 == 0:
         raise ValueError(f"boundary loss: theta0={theta0} must be odd and >= 1")
     p = probs.astype(jnp.float32)
-    y = jax.nn.one_hot(labels, num_classes or p.shape[-1], dtype=jnp.float32)
+    y = jax.nn.one_hot(labels, p.shape[-1], dtype=jnp.float32)
     gb = _maxpool(1.0 - y, theta0) - (1.0 - y)
     pb = _maxpool(1.0 - p, theta0) - (1.0 - p)
     eps, axes = 1e-7, (1, 2)
@@ -333,11 +333,12 @@ def head_losses(
         out["dice"] = dice_loss_from_probs(probs, labels, cfg["dice_smooth"], ignore_id)
     if cfg["lovasz_weight"]:
         out["lovasz"] = lovasz_softmax_from_probs(probs, labels, ignore_id)
-    if cfg["boundary_weight"] and cfg["boundary_variant"] == "cenet":
-        out["boundary"] = cenet_boundary_loss_from_probs(probs, labels, cfg["boundary_theta0"])
-    elif cfg["boundary_weight"]:
-        out["boundary"] = boundary_loss_from_probs(
-            probs, labels, cfg["boundary_theta0"], cfg["boundary_theta"], ignore_id
+    if cfg["boundary_weight"]:
+        theta0 = cfg["boundary_theta0"]
+        out["boundary"] = (
+            cenet_boundary_loss_from_probs(probs, labels, theta0)
+            if cfg["boundary_variant"] == "cenet"
+            else boundary_loss_from_probs(probs, labels, theta0, cfg["boundary_theta"], ignore_id)
         )
     return out
 

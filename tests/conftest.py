@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import pathlib
 
@@ -30,6 +31,20 @@ SHARED_DATA = pathlib.Path(
     os.environ.get("RANGEFORMER_SHARED_DATA", REPO.parent / "shared" / "data")
 )
 KITTI_ROOT = SHARED_DATA / "semantickitti"
+# The unmodified reference files (peers' networks, trainers, the official evaluators).
+REFERENCE_PEERS = REPO.parent / "shared" / "reference" / "peers"
+
+
+def load_reference(path: pathlib.Path, module_name: str):
+    """A reference file imported by path as `module_name`; skips the test when absent."""
+    if not path.is_file():
+        pytest.skip(f"reference file {path} not found (../shared/reference/peers absent)")
+    spec = importlib.util.spec_from_file_location(module_name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 NUSCENES_ROOT = SHARED_DATA / "nuscenes"
 
 

@@ -12,7 +12,6 @@ nuscenes-devkit's evaluator classes (skipped when it is not installed).
 from __future__ import annotations
 
 import contextlib
-import importlib.util
 import io
 import json
 import pathlib
@@ -22,6 +21,7 @@ import zipfile
 
 import numpy as np
 import pytest
+from conftest import load_reference
 
 from rangeformer_jax import metrics as M
 from rangeformer_jax.data import labels as L
@@ -42,13 +42,7 @@ STUFF = ["road", "sidewalk", "parking", "other-ground", "building", "vegetation"
 
 
 def _load_api(name: str):
-    path = API / f"{name}.py"
-    if not path.is_file():
-        pytest.skip(f"semantic-kitti-api reference {path} not found")
-    spec = importlib.util.spec_from_file_location(f"skapi_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_reference(API / f"{name}.py", f"skapi_{name}")
 
 
 def _quiet(fn, *args, **kw):

@@ -10,19 +10,19 @@ with each activation CENet's trainer offers, at 64x512 and at 48x360 (not a powe
 
 from __future__ import annotations
 
-import importlib.util
 import pathlib
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import REFERENCE_PEERS, load_reference
 
 from rangeformer_jax import models
 from rangeformer_jax.models import cenet, convert, fidnet
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-PEERS = REPO.parent / "shared" / "reference" / "peers" / "cenet"
+PEERS = REFERENCE_PEERS / "cenet"
 K = 20
 FILES = {"fidnet": "Fid.py", "cenet": "ResNet.py"}
 OURS = {"fidnet": fidnet, "cenet": cenet}
@@ -48,14 +48,8 @@ def _torch():
 
 
 def _peer_module(network: str):
-    path = PEERS / FILES[network]
-    if not path.is_file():
-        pytest.skip(f"reference peers not found: {path} (../shared/reference/peers absent)")
     _torch()
-    spec = importlib.util.spec_from_file_location(f"_peer_{network}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_reference(PEERS / FILES[network], f"_peer_{network}")
 
 
 def _original(network: str, activation: str = "leaky_relu", aux: bool = True, seed: int = 0):
@@ -318,12 +312,7 @@ def _cenet_boundary_loss():
     module sees torch with `eye` on the CPU (everything else untouched)."""
     torch = _torch()
     pytest.importorskip("cv2", reason="CENet's boundary_loss.py imports cv2")
-    path = PEERS / "boundary_loss.py"
-    if not path.is_file():
-        pytest.skip(f"reference peers not found: {path}")
-    spec = importlib.util.spec_from_file_location("_peer_boundary_loss", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module = load_reference(PEERS / "boundary_loss.py", "_peer_boundary_loss")
 
     class CpuTorch:
         def __getattr__(self, name):

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
+from conftest import REFERENCE_PEERS, load_reference
 
 from configs import kitti
 from rangeformer_jax import config as config_lib
@@ -135,20 +136,22 @@ def test_onecycle_adamw_matches_pytorch_step_for_step(n):
     np.testing.assert_allclose(params["kernel"], wt.detach().numpy(), rtol=1e-4, atol=1e-6)
 
 
-PEERS = pathlib.Path(__file__).resolve().parents[2] / "shared" / "reference" / "peers"
-
-
 def _peer_module(name: str):
-    """A file of ../shared/reference/peers/cenet loaded by path (skips when absent)."""
-    import importlib.util
+    return load_reference(REFERENCE_PEERS / "cenet" / name, f"cenet_{pathlib.Path(name).stem}")
 
-    path = PEERS / "cenet" / name
-    if not path.exists():
-        pytest.skip(f"CENet's {name} not found at {path}")
-    spec = importlib.util.spec_from_file_location(f"cenet_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+
+def _lr_curves(config, steps: int, steps_per_epoch: int, opt, sched):
+    """(ours, theirs): the lr of every update of a run, our schedule's (jitted over all
+    steps) and the torch scheduler's, read before each optimizer step and stepped after it
+    as CENet's trainer does."""
+    fn = train.learning_rate_schedule(config, steps, steps_per_epoch)
+    ours = np.asarray(jax.jit(jax.vmap(fn))(jnp.arange(steps)))
+    theirs = []
+    for _ in range(steps):
+        theirs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    return ours, np.asarray(theirs)
 
 
 @pytest.mark.parity
@@ -173,20 +176,14 @@ def test_cosine_restarts_equals_cenets_scheduler_at_every_step(
     s = c.schedule
     s.name, s.min_lr, s.first_cycle_epochs, s.cycle_mult = "cosine_restarts", 1e-4, first, mult
     s.warmup_epochs, s.gamma = warmup, gamma
-    n = epochs * steps_per_epoch
-    ours = jax.jit(jax.vmap(train.learning_rate_schedule(c, n, steps_per_epoch)))(jnp.arange(n))
     w = torch.nn.Parameter(torch.zeros(1))
     opt = torch.optim.SGD([w], lr=1e-4, momentum=0.9, weight_decay=1e-4)
     sched = cosine.CosineAnnealingWarmUpRestarts(
         opt, T_0=int(first * steps_per_epoch), T_mult=mult, eta_max=0.01,
         T_up=int(warmup * steps_per_epoch), gamma=gamma,
     )  # fmt: skip
-    theirs = []
-    for _ in range(n):
-        theirs.append(opt.param_groups[0]["lr"])
-        opt.step()
-        sched.step()
-    np.testing.assert_allclose(np.asarray(ours), theirs, rtol=2e-6, atol=1e-9)
+    ours, theirs = _lr_curves(c, epochs * steps_per_epoch, steps_per_epoch, opt, sched)
+    np.testing.assert_allclose(ours, theirs, rtol=2e-6, atol=1e-9)
     assert max(theirs) == pytest.approx(0.01)  # the peak is reached
 
 
@@ -195,7 +192,7 @@ def test_peer_configs_take_senet_512s_schedule(name):
     import importlib
 
     yaml = pytest.importorskip("yaml")
-    path = PEERS / "cenet" / "senet-512.yml"
+    path = REFERENCE_PEERS / "cenet" / "senet-512.yml"
     if not path.exists():
         pytest.skip(f"CENet's senet-512.yml not found at {path}")
     train_cfg = yaml.safe_load(path.read_text())["train"]
@@ -229,20 +226,14 @@ def test_warmup_decay_equals_cenets_scheduler_at_every_step(
         warmup,
         lr_decay,
     )
-    n = epochs * steps_per_epoch
-    ours = jax.jit(jax.vmap(train.learning_rate_schedule(c, n, steps_per_epoch)))(jnp.arange(n))
     w = torch.nn.Parameter(torch.zeros(1))
     opt = torch.optim.SGD([w], lr=0.01, momentum=0.9, weight_decay=1e-4)
     sched = warmup_lr.warmupLR(
         opt, lr=0.01, warmup_steps=int(warmup * steps_per_epoch), momentum=0.9,
         decay=lr_decay ** (1 / steps_per_epoch),
     )  # fmt: skip
-    theirs = []
-    for _ in range(n):
-        theirs.append(opt.param_groups[0]["lr"])
-        opt.step()
-        sched.step()
-    np.testing.assert_allclose(np.asarray(ours), theirs, rtol=2e-6, atol=1e-9)
+    ours, theirs = _lr_curves(c, epochs * steps_per_epoch, steps_per_epoch, opt, sched)
+    np.testing.assert_allclose(ours, theirs, rtol=2e-6, atol=1e-9)
 
 
 def test_cosine_restarts_needs_the_epoch_length():
