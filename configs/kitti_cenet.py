@@ -13,15 +13,18 @@ mIoU): W=1920 in Z=5 views of 64x384, RangeAug and RangePost applied, CENet's ow
 Arguments as configs/kitti.py's (`:base`, `:tiny`, `:test` presets; variant=..., sample=True:
 the three shared sample scans at CPU scale, full sample width, no STR).
 
-The recipe is CENet's (its senet-512.yml and trainer): SGD, momentum 0.9, weight decay 1e-4,
-batch 6, 100 epochs, its cosine warm restarts stepped per batch (`schedule.name =
+The recipe is CENet's (its senet-512.yml and trainer): SGD, momentum 0.9, weight decay 1e-4
+on every parameter (BatchNorm scales and biases included: `optim.decay_on = "all"`), batch
+6, 100 epochs, its cosine warm restarts stepped per batch (`schedule.name =
 "cosine_restarts"`: 1e-4 -> 0.01 linearly over the first epoch of each 50-epoch cycle, a
 half cosine back to 1e-4 over the rest, two cycles, gamma 1), no gradient clipping,
 Hardswish; every head (main + 3 auxiliary, weight 1 each: `train.lamda`) gets weighted
-CE + 1.5 Lovász + 1 boundary loss, the boundary term as CENet computes it
-(`loss.boundary_variant = "cenet"`), class weights 1 / (f_c + 0.001); kNN post-processing
-with k=7, S=7, sigma=1, cutoff=2 m. The paper's STR rows keep that recipe's epochs ("the
-same number of training epochs"), and apply RangeAug and RangePost.
+CE (on log of the softmax clamped at 1e-8: `loss.ce_prob_min`) + 1.5 Lovász + 1 boundary
+loss, the boundary term as CENet computes it (`loss.boundary_variant = "cenet"`), class
+weights 1 / (f_c + 0.001); kNN post-processing with k=7, S=7, sigma=1, cutoff=2 m.
+BatchNorm updates its running variance with the unbiased batch variance, as PyTorch's does
+(`models/batchnorm.py`). The paper's STR rows keep that recipe's epochs ("the same number
+of training epochs"), and apply RangeAug and RangePost.
 """
 
 from configs import default, kitti
@@ -41,6 +44,7 @@ def peer_config(arg, network: str, activation: str, postprocess: str):
     o, s, loss = c.optim, c.schedule, c.loss
     o.name, o.learning_rate, o.momentum, o.weight_decay = "sgd", 0.01, 0.9, 1e-4
     o.batch_size, o.grad_clip = 6, 0.0
+    o.decay_on = "all"  # torch.optim.SGD(model.parameters(), weight_decay=...)
     c.train.num_epochs = 100
     # senet-512.yml's "consine" group: min_lr, first_cycle, cycle, wup_epochs, gamma.
     s.name, s.min_lr, s.first_cycle_epochs, s.cycle_mult = "cosine_restarts", 1e-4, 50.0, 1
@@ -49,6 +53,7 @@ def peer_config(arg, network: str, activation: str, postprocess: str):
     loss.head_weights = (1.0, 1.0, 1.0, 1.0)  # main + 3 auxiliary heads (lamda = 1)
     loss.aux_terms = ("ce", "lovasz", "boundary")
     loss.boundary_variant = "cenet"  # its boundary_loss.py, not Bokhovkin's as we define it
+    loss.ce_prob_min = 1e-8  # NLLLoss(log(softmax.clamp(min=1e-8))): no gradient below it
     i = c.inference
     i.postprocess = postprocess
     i.knn_k, i.knn_window, i.knn_sigma, i.knn_cutoff = 7, 7, 1.0, 2.0

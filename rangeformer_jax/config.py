@@ -117,6 +117,7 @@ def loss_config() -> ml_collections.ConfigDict:
     """The `loss` group: the peers' CE 1 + Lovász 1.5 + boundary 1, plus dice 1 (paper §4)."""
     c = ml_collections.ConfigDict()
     c.ce_weight = 1.0
+    c.ce_prob_min = 0.0  # > 0: -log max(p, floor), CENet's log(softmax.clamp(min=1e-8))
     c.dice_weight = 1.0
     c.lovasz_weight = 1.5
     c.boundary_weight = 1.0
@@ -144,7 +145,10 @@ def optim_config() -> ml_collections.ConfigDict:
     c.name = "adamw"  # adamw | sgd
     c.batch_size = 32  # global batch over all devices and processes (paper: 32)
     c.learning_rate = 1e-3  # OneCycle peak (paper)
-    c.weight_decay = 0.01  # not on biases and norm scales (AdamW decoupled, SGD coupled)
+    c.weight_decay = 0.01  # AdamW decoupled, SGD coupled (added to the gradient)
+    # decay_on: "weights" = conv kernels and dense matrices only (not biases, norm scales);
+    # "all" = every parameter, as torch.optim.SGD(model.parameters()) does (CENet's trainer).
+    c.decay_on = "weights"
     c.b1 = 0.9  # AdamW beta1 when schedule.cycle_momentum is off
     c.b2 = 0.999
     c.grad_clip = 1.0  # global-norm clipping; 0 disables
@@ -374,6 +378,8 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
         raise ConfigError(str(e)) from None
     if config.optim.name not in ("adamw", "sgd"):
         raise ConfigError(f"config.optim.name={config.optim.name!r}: choose adamw or sgd")
+    if config.optim.get("decay_on", "weights") not in ("weights", "all"):
+        raise ConfigError(f"config.optim.decay_on={config.optim.decay_on!r}: weights or all")
     if config.loss.boundary_variant not in ("bokhovkin", "cenet"):
         raise ConfigError(
             f"config.loss.boundary_variant={config.loss.boundary_variant!r}: bokhovkin or cenet"

@@ -22,6 +22,7 @@ Definitions chosen where the paper is silent (see each function):
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any
 
@@ -82,12 +83,16 @@ def cross_entropy(
     labels: jax.Array,
     class_weights: jax.Array | np.ndarray | None = None,
     ignore_id: int = IGNORE_ID,
+    prob_min: float = 0.0,
 ) -> jax.Array:
     """Class-weighted cross-entropy, mean over valid pixels (paper §4).
 
     loss = Σ_i w[y_i]·(−log p_i[y_i]) / Σ_i w[y_i] over pixels with y_i != ignore_id;
     w = 1 everywhere when ``class_weights`` is None. Shapes: logits [B,H,W,C],
     labels [B,H,W], class_weights [C] (e.g. ``SEMANTIC_KITTI.class_weights()``).
+    ``prob_min`` > 0 takes −log max(p, prob_min), as the peers' trainers do (CENet:
+    ``NLLLoss(log(softmax.clamp(min=1e-8)))``): a pixel whose true class is below the
+    floor adds −log(prob_min) and no gradient.
     """
     _check_pair(logits, labels, "cross_entropy logits")
     logits = logits.astype(jnp.float32)
@@ -95,6 +100,8 @@ def cross_entropy(
     valid = _valid(labels, ignore_id)
     safe_labels = jnp.where(valid, labels, 0)
     logp = jax.nn.log_softmax(logits, axis=-1)
+    if prob_min > 0:
+        logp = jnp.maximum(logp, math.log(prob_min))
     nll = -jnp.take_along_axis(logp, safe_labels[..., None], axis=-1)[..., 0]
     if class_weights is None:
         w = valid.astype(jnp.float32)
@@ -328,7 +335,7 @@ def head_losses(
     probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
     out = {}
     if cfg["ce_weight"]:
-        out["ce"] = cross_entropy(logits, labels, class_weights, ignore_id)
+        out["ce"] = cross_entropy(logits, labels, class_weights, ignore_id, cfg["ce_prob_min"])
     if cfg["dice_weight"]:
         out["dice"] = dice_loss_from_probs(probs, labels, cfg["dice_smooth"], ignore_id)
     if cfg["lovasz_weight"]:

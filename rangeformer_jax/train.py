@@ -219,7 +219,7 @@ def momentum_schedule(config, total_steps: int) -> optax.Schedule | None:
 
 
 def _decay_mask(params):
-    # No weight decay on biases and norm scales (1-D leaves).
+    # optim.decay_on = "weights": no weight decay on biases and norm scales (1-D leaves).
     return jax.tree.map(lambda p: p.ndim > 1, params)
 
 
@@ -230,6 +230,7 @@ def make_optimizer(
     + clip_grad_norm_ + the schedule (OneCycleLR with beta1 cycled by default)."""
     o = config.optim
     sched = learning_rate_schedule(config, total_steps, steps_per_epoch)
+    mask = None if o.get("decay_on", "weights") == "all" else _decay_mask
     if o.name == "adamw":
         b1 = momentum_schedule(config, total_steps)
         # mask is a function, not a hyperparameter: static, or inject_hyperparams would
@@ -237,12 +238,12 @@ def make_optimizer(
         adamw = optax.inject_hyperparams(optax.adamw, static_args=("mask",))
         opt = adamw(
             learning_rate=sched, b1=o.b1 if b1 is None else b1, b2=o.b2,
-            weight_decay=o.weight_decay, mask=_decay_mask,
+            weight_decay=o.weight_decay, mask=mask,
         )  # fmt: skip
     else:
         # torch SGD's weight_decay is coupled (added to the gradient before momentum).
         opt = optax.chain(
-            optax.add_decayed_weights(o.weight_decay, mask=_decay_mask),
+            optax.add_decayed_weights(o.weight_decay, mask=mask),
             optax.sgd(sched, momentum=o.momentum or None),
         )
     if o.grad_clip and o.grad_clip > 0:

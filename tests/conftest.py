@@ -45,6 +45,25 @@ def load_reference(path: pathlib.Path, module_name: str):
     return module
 
 
+def cenet_boundary_module():
+    """CENet's boundary_loss.py, loaded as is; its one_hot asks for a CUDA eye, so the
+    module sees torch with `eye` on the CPU (everything else untouched)."""
+    torch = pytest.importorskip("torch", reason="the parity extra (torch) is not installed")
+    pytest.importorskip("cv2", reason="CENet's boundary_loss.py imports cv2")
+    module = load_reference(REFERENCE_PEERS / "cenet" / "boundary_loss.py", "_peer_boundary_loss")
+
+    class CpuTorch:
+        def __getattr__(self, name):
+            return getattr(torch, name)
+
+        @staticmethod
+        def eye(*args, device=None, **kwargs):
+            return torch.eye(*args, **kwargs)
+
+    module.torch = CpuTorch()
+    return module
+
+
 NUSCENES_ROOT = SHARED_DATA / "nuscenes"
 
 

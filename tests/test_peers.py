@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import REFERENCE_PEERS, load_reference
+from conftest import REFERENCE_PEERS, cenet_boundary_module, load_reference
 
 from rangeformer_jax import models
 from rangeformer_jax.models import cenet, convert, fidnet
@@ -308,22 +308,7 @@ def test_loss_with_three_aux_heads_and_a_train_step():
 
 
 def _cenet_boundary_loss():
-    """CENet's BoundaryLoss, its file loaded as is; its one_hot asks for a CUDA eye, so the
-    module sees torch with `eye` on the CPU (everything else untouched)."""
-    torch = _torch()
-    pytest.importorskip("cv2", reason="CENet's boundary_loss.py imports cv2")
-    module = load_reference(PEERS / "boundary_loss.py", "_peer_boundary_loss")
-
-    class CpuTorch:
-        def __getattr__(self, name):
-            return getattr(torch, name)
-
-        @staticmethod
-        def eye(*args, device=None, **kwargs):
-            return torch.eye(*args, **kwargs)
-
-    module.torch = CpuTorch()
-    return module.BoundaryLoss()
+    return cenet_boundary_module().BoundaryLoss()
 
 
 @pytest.mark.parity

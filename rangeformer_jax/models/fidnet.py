@@ -26,8 +26,9 @@ Outputs (the RangeFormer convention)::
 
 Activation: LeakyReLU (slope 0.01, the files' default), Hardswish or SiLU everywhere, as
 CENet's trainer swaps it (``train.act`` of its configs; senet-512.yml: Hardswish).
-BatchNorm as PyTorch's (momentum 0.1, eps 1e-5): eval mode uses the running statistics,
-``axis_name`` reduces the batch statistics over a pmap / shard_map axis.
+BatchNorm as PyTorch's (momentum 0.1, eps 1e-5, unbiased running variance: ``batchnorm.py``):
+eval mode uses the running statistics, ``axis_name`` reduces the batch statistics over a
+pmap / shard_map axis.
 
 Input (``peer_input``): False feeds all 6 of our channels, normalised as the dataset
 registry says (``data/datasets.py``). True selects and reorders ours into the peers' 5
@@ -57,6 +58,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rangeformer_jax.models.batchnorm import BatchNorm
 from rangeformer_jax.models.numerics import operand_conv
 from rangeformer_jax.models.options import check_build_args
 
@@ -167,7 +169,7 @@ class ConvBNAct(nn.Module):
             conv_general_dilated=operand_conv(self.matmul_dtype),
             name="conv",
         )(x)
-        x = nn.BatchNorm(
+        x = BatchNorm(
             use_running_average=not train,
             momentum=0.9,  # = 1 - PyTorch's 0.1
             epsilon=1e-5,
@@ -206,7 +208,7 @@ class BasicBlock(nn.Module):
             )  # fmt: skip
 
         def bn(name):
-            return nn.BatchNorm(
+            return BatchNorm(
                 use_running_average=not train, momentum=0.9, epsilon=1e-5,
                 axis_name=self.axis_name, name=name, **kw,
             )  # fmt: skip

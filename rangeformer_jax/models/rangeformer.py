@@ -50,6 +50,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from rangeformer_jax.models.batchnorm import BatchNorm
 from rangeformer_jax.models.numerics import (
     attention,
     dense_dot_general,
@@ -138,7 +139,7 @@ class RangeEmbedding(nn.Module):
                 dot_general=dense_dot_general(self.matmul_dtype),
                 name=f"fc{i}",
             )(x)
-            x = nn.BatchNorm(
+            x = BatchNorm(
                 use_running_average=not train,
                 momentum=self.momentum,
                 epsilon=self.epsilon,
@@ -542,7 +543,7 @@ class SemanticHead(nn.Module):
                 wa, ba = _DenseParams(self.num_classes, name=f"aux_{i}", **kw)(self.embed_dim)
                 a = matmul(f, w @ wa, self.matmul_dtype) + (b @ wa + ba)
                 aux.append(upsample_bilinear(a, size).astype(jnp.float32))
-        fused = nn.BatchNorm(
+        fused = BatchNorm(
             use_running_average=not train,
             momentum=self.bn_momentum,
             epsilon=1e-5,
