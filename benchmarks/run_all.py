@@ -214,6 +214,25 @@ BENCHES = (
         backend="cpu",
     ),
     Bench(
+        "training_parity",
+        "Training parity: our step against CENet's trainer, step for step (CPU)",
+        (),
+        ("--networks", "cenet"),
+        "CENet's own trainer.py (its network, class weights, every head's loss, SGD and "
+        "schedule from senet-512.yml, float32 on the CPU) against our jitted train step "
+        "(configs/kitti_cenet.py / kitti_fidnet.py) for 10 steps from the trainer's random "
+        "initialisation, on 32x64 crops of the shared real scans, batch 2: the worst "
+        "relative difference of a step's loss, of a head's term, of a parameter tensor and "
+        "of a BatchNorm statistic after the last step, beside the same trainer's own spread "
+        "when its start changes by 1e-6 (its trajectory is chaotic at senet-512.yml's rates, "
+        "so both run them x 1/1000), and the time per training step of each. The worst "
+        "parameter tensors are BatchNorm shifts, whose gradient is mostly cancellation (a "
+        "shift followed by a convolution and another BatchNorm): the trainer's own spread "
+        "is as large there. It cannot show full-length training or its final mIoU.",
+        "Paper Table 1 (full training): CENet w/ STR 65.8, FIDNet w/ STR 60.1 test mIoU.",
+        backend="cpu",
+    ),
+    Bench(
         "ablation",
         "RangeAug and RangePost on three networks, demo scale",
         (),

@@ -46,22 +46,15 @@ def load_reference(path: pathlib.Path, module_name: str):
 
 
 def cenet_boundary_module():
-    """CENet's boundary_loss.py, loaded as is; its one_hot asks for a CUDA eye, so the
-    module sees torch with `eye` on the CPU (everything else untouched)."""
-    torch = pytest.importorskip("torch", reason="the parity extra (torch) is not installed")
+    """CENet's boundary_loss.py on the CPU (benchmarks/training_parity.py: boundary_module);
+    skips the test when torch, cv2 or the file is absent."""
+    pytest.importorskip("torch", reason="the parity extra (torch) is not installed")
     pytest.importorskip("cv2", reason="CENet's boundary_loss.py imports cv2")
-    module = load_reference(REFERENCE_PEERS / "cenet" / "boundary_loss.py", "_peer_boundary_loss")
+    if not (REFERENCE_PEERS / "cenet" / "boundary_loss.py").is_file():
+        pytest.skip("CENet's boundary_loss.py not found (../shared/reference/peers absent)")
+    from benchmarks import training_parity
 
-    class CpuTorch:
-        def __getattr__(self, name):
-            return getattr(torch, name)
-
-        @staticmethod
-        def eye(*args, device=None, **kwargs):
-            return torch.eye(*args, **kwargs)
-
-    module.torch = CpuTorch()
-    return module
+    return training_parity.boundary_module()
 
 
 NUSCENES_ROOT = SHARED_DATA / "nuscenes"

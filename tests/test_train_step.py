@@ -91,6 +91,66 @@ def test_one_device_equals_eight_devices_and_pmap(setup):
     assert max(jax.tree.leaves(delta)) > 1e-4
 
 
+def recipe_config(network: str):
+    """The test variant of a network with its own recipe: RangeFormer's (configs/kitti.py:
+    AdamW, OneCycle with beta1 cycled, clipping, CE + Lovász + boundary + dice on every
+    head) or CENet's (configs/kitti_cenet.py: SGD on every parameter, cosine warm restarts,
+    CENet's boundary loss and clamped CE), float32, batch 8 of 16 x 64."""
+    from configs import kitti_cenet
+
+    c = kitti_cenet.get_config("variant=test") if network == "cenet" else kitti.get_config("test")
+    c.data.height, c.data.width, c.data.str_views = 16, 64, 1
+    c.model.dtype, c.model.remat = "float32", False
+    if network == "rangeformer":  # dropout / drop path draw per-device masks
+        c.model.overrides = {"drop_path_rate": 0.0, "head_dropout": 0.0}
+    c.optim.batch_size = 8
+    return c
+
+
+@pytest.mark.slow  # two compiles of each recipe's step, 10 steps each
+@pytest.mark.parametrize("network", ["rangeformer", "cenet"])
+def test_eight_devices_follow_the_one_device_trajectory(network):
+    """10 steps of a recipe's step sharded over 8 devices (BatchNorm statistics of the global
+    batch, as the sharded jit computes them) against 1 device: every step's loss within
+    1e-4, every parameter and BatchNorm statistic within 1e-3 of the tensor's scale."""
+    steps = 10
+    c = recipe_config(network)
+    model = models.build(c.model)
+    tx = train.make_optimizer(c, steps, steps_per_epoch=3)
+    batches = [fake_batch(seed=i) for i in range(steps)]
+
+    def run(n):
+        cfg = c.copy_and_resolve_references()
+        cfg.mesh.data = n
+        mesh = train.make_mesh(cfg)
+        state, shardings = train.create_train_state(cfg, model, tx, mesh)
+        start = jax.device_get(state.params)
+        step = train.make_train_step(cfg, model, tx, mesh, shardings)
+        losses = []
+        for b in batches:
+            state, m = step(state, train.shard_batch(b, mesh))
+            losses.append(float(m["loss"]))
+        return np.asarray(losses), jax.device_get(state), start
+
+    l1, s1, start = run(1)
+    l8, s8, _ = run(8)
+    np.testing.assert_allclose(l8, l1, rtol=1e-4)
+    rel = lambda a, b: float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12))
+    for name in ("params", "batch_stats"):
+        diffs = jax.tree_util.tree_leaves_with_path(
+            jax.tree.map(rel, getattr(s8, name), getattr(s1, name))
+        )
+        # The attention's key bias adds q.b to every logit of a query: the softmax over keys
+        # does not see it, so its gradient is zero up to rounding, which AdamW normalises
+        # into lr-sized steps of either sign. No two summation orders agree on it, and
+        # it does not change the function (the losses above).
+        worst = max(v for k, v in diffs if "['key']['bias']" not in jax.tree_util.keystr(k))
+        assert worst <= 1e-3, (name, worst)
+    moved = max(jax.tree.leaves(jax.tree.map(rel, s1.params, start)))
+    assert moved > 1e-3  # the trajectory went somewhere: equality is not "nothing happened"
+    assert l1[-1] != l1[0]
+
+
 def test_onecycle_schedule_shape():
     c = small_config()
     c.schedule.name = "onecycle"

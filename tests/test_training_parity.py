@@ -1,446 +1,62 @@
-"""Our training against the trainers behind the published numbers, step for step.
+"""Our training against the trainer behind the published numbers, step for step.
 
-CENet and FIDNet: CENet's own trainer (``trainer.py`` in ``../shared/reference/peers/cenet``,
-loaded unmodified with its network, losses and schedulers) builds the model, the class
-weights, the loss of every head, SGD and the schedule from senet-512.yml's ``train`` group,
-and runs ``Trainer.train_epoch`` on the CPU in float32 (its autocast and GradScaler are the
-CUDA ones: inactive on the CPU). Our train step starts from its initial weights
-(``convert.convert_peer``) and trains on the same batches: crops of the shared real scans'
-range images, batch 2, a fixed order, no augmentation. Every step's loss and terms, the
-learning rate, and after the last step every parameter and BatchNorm statistic are compared.
-The worst differences are what ``benchmarks/training_parity.py`` reports.
+CENet's own ``trainer.py`` (with its network, losses and schedulers, loaded unmodified from
+``../shared/reference/peers/cenet``) against our jitted train step for 10 steps of CENet
+(Hardswish, cosine warm restarts) and FIDNet (LeakyReLU, warm-up then decay) on crops of
+the shared real scans: how the two are run and compared is ``benchmarks/training_parity.py``
+(whose table BENCHMARKS.md shows); the bounds are asserted here.
 """
 
 from __future__ import annotations
 
-import sys
-import types
-
 import numpy as np
 import pytest
-import yaml
-from conftest import REFERENCE_PEERS, cenet_boundary_module, load_reference
-
-from rangeformer_jax.data import labels as L
-
-PEERS = REFERENCE_PEERS / "cenet"
-STEPS, BATCH = 10, 2
-STEPS_PER_EPOCH = 3  # the schedules' epochs, short enough that 10 steps see warm-up and more
-# senet-512.yml's learning rates times this. At its own rates the trainer's trajectory is
-# chaotic from the first steps (measured here: initial weights changed by 1e-6 relative move
-# its step-4 loss by 3%), so no second implementation, nor the trainer on other hardware,
-# could follow it to 1e-4; at 1/1000 of them that change moves its losses by about 1e-4
-# over 10 steps (FIDNet, the more sensitive of the two; CENet about 10x less).
-LR_SCALE = 0.001
-ROWS = slice(16, 48)  # 32 of the 64 beams: the band around the horizon
+from conftest import REFERENCE_PEERS
 
 pytestmark = pytest.mark.parity
 
 
-def _torch():
-    torch = pytest.importorskip("torch", reason="the parity extra (torch) is not installed")
+@pytest.fixture(scope="module")
+def parity():
+    pytest.importorskip("torch", reason="the parity extra (torch) is not installed")
     pytest.importorskip("cv2", reason="CENet's trainer and boundary loss import cv2")
-    return torch
-
-
-# ----------------------------------------------------------------------- CENet's trainer
-
-
-class _Meter:
-    """The interface of CENet's ``common/avgmeter.AverageMeter`` (not among the reference
-    files); every instance keeps the values it was given, so the test reads the loss the
-    trainer itself computed at each step."""
-
-    made: list[_Meter] = []
-
-    def __init__(self):
-        self.val = self.avg = self.sum = self.count = 0
-        self.history: list[float] = []
-        _Meter.made.append(self)
-
-    def update(self, val, n=1):
-        self.val = val
-        self.history.append(float(val))
-        self.sum += val * n
-        self.count += n
-        self.avg = self.sum / self.count
-
-
-class _Recorder:
-    """A loss module of the trainer, recording each value it returns."""
-
-    def __init__(self, fn):
-        self.fn, self.values = fn, []
-
-    def __call__(self, *args):
-        out = self.fn(*args)
-        self.values.append(float(out.detach()))
-        return out
-
-
-def _module(name: str, **attrs) -> types.ModuleType:
-    m = types.ModuleType(name)
-    m.__dict__.update(attrs)
-    return m
-
-
-def _cenet_trainer_class(monkeypatch, boundary_module):
-    """``trainer.Trainer`` with its imports served from the reference files; what is not
-    among them (CENet's average meter, its SyncBN converter, TensorBoard's writer, the
-    dataset parser) is replaced by the smallest object with the interface it uses."""
-    torch = _torch()
-    served = {
-        "common": _module("common"),
-        "common.avgmeter": _module("common.avgmeter", AverageMeter=_Meter),
-        "common.sync_batchnorm": _module("common.sync_batchnorm"),
-        "common.sync_batchnorm.batchnorm": _module("bn", convert_model=lambda m: m),
-        "torch.utils.tensorboard": _module("tb", SummaryWriter=lambda **kw: None),
-        "modules": _module("modules"),
-        "modules.scheduler": _module("modules.scheduler"),
-        "modules.losses": _module("modules.losses"),
-        "modules.network": _module("modules.network"),
-        "modules.losses.boundary_loss": boundary_module,
-        "dataset": _module("dataset"),
-        "dataset.kitti": _module("dataset.kitti"),
-        "dataset.kitti.parser": _module("dataset.kitti.parser", Parser=_Parser),
-    }
-    for name, file in {
-        "modules.scheduler.warmupLR": "warmupLR.py",
-        "modules.scheduler.cosine": "cosine.py",
-        "modules.ioueval": "ioueval.py",
-        "modules.losses.Lovasz_Softmax": "Lovasz_Softmax.py",
-        "modules.network.ResNet": "ResNet.py",
-        "modules.network.Fid": "Fid.py",
-    }.items():
-        served[name] = load_reference(PEERS / file, f"_peer_{name.replace('.', '_')}")
-    for name, module in served.items():
-        monkeypatch.setitem(sys.modules, name, module)
-    assert torch.utils is not None
-    return load_reference(PEERS / "trainer.py", "_peer_trainer").Trainer
-
-
-class _Parser:
-    """CENet's dataset parser as the trainer's constructor and train_epoch use it: class
-    count, label map, and the number of batches per epoch."""
-
-    def __init__(self, **kwargs):
-        self.learning_map = kwargs["learning_map"]
-
-    def get_n_classes(self):
-        return L.SEMANTIC_KITTI.num_classes
-
-    def to_xentropy(self, label):
-        return self.learning_map[label]
-
-    def get_train_size(self):
-        return STEPS_PER_EPOCH
-
-    def get_valid_size(self):
-        return 1
-
-
-def _data_yaml():
-    """The parts of semantic-kitti.yaml the trainer reads, from the package's copy of the
-    label facts: each train class stands for one raw id carrying its whole frequency."""
-    ls = L.SEMANTIC_KITTI
-    raw_of = ls.learning_map_inv
-    return {
-        "content": {raw_of[c]: float(ls.frequencies[c]) for c in range(ls.num_classes)},
-        "learning_map": {raw_of[c]: c for c in range(ls.num_classes)},
-        "learning_map_inv": raw_of,
-        "learning_ignore": {c: c == L.IGNORE_ID for c in range(ls.num_classes)},
-        "split": {"train": [], "valid": []},
-        "labels": {},
-        "color_map": {},
-    }
-
-
-def _arch(pipeline: str, act: str, scheduler: str):
-    """senet-512.yml with the run shortened: its ``train`` group as published, except the
-    schedule's cycle (2 epochs of 3 steps, so 10 steps cross a restart), its learning rates
-    (times LR_SCALE), the batch and what only logs (scans shown, reports)."""
-    arch = yaml.safe_load((PEERS / "senet-512.yml").read_text())
-    t = arch["train"]
-    t.update(pipeline=pipeline, act=act, scheduler=scheduler, batch_size=BATCH, max_epochs=1)
-    t.update(show_scans=False, save_scans=False, report_batch=STEPS, workers=0)
-    t["consine"]["first_cycle"] = 2
-    for group, key in (("consine", "min_lr"), ("consine", "max_lr"), ("decay", "lr")):
-        t[group][key] *= LR_SCALE
-    return arch
-
-
-def run_cenet_trainer(
-    tmp_path, monkeypatch, batches, pipeline, act, scheduler, seed=0, perturb=0.0
-):
-    """CENet's Trainer on `batches`: (initial state_dict, per-step records, trained model).
-    `perturb` > 0 multiplies every initial weight by 1 + perturb * N(0, 1) after the
-    initial state is taken (the trainer's own sensitivity to rounding)."""
-    torch = _torch()
-    Trainer = _cenet_trainer_class(monkeypatch, cenet_boundary_module())
-    torch.manual_seed(seed)
-    trainer = Trainer(_arch(pipeline, act, scheduler), _data_yaml(), "", str(tmp_path))
-    initial = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
-    if perturb:
-        g = torch.Generator().manual_seed(seed + 1)
-        with torch.no_grad():
-            for w in trainer.model.parameters():
-                w.mul_(1 + perturb * torch.randn(w.shape, generator=g))
-    ce, trainer.ls, trainer.bd = (
-        _Recorder(trainer.criterion), _Recorder(trainer.ls), _Recorder(trainer.bd),
-    )  # fmt: skip
-    lrs = []
-    step = trainer.optimizer.step
-
-    def recording_step(*args, **kwargs):
-        lrs.append(trainer.optimizer.param_groups[0]["lr"])
-        return step(*args, **kwargs)
-
-    trainer.optimizer.step = recording_step
-    loader = [
-        (
-            torch.from_numpy(np.ascontiguousarray(b["peer_input"])),
-            None,
-            torch.from_numpy(b["label"].astype(np.int64)),
-            *([None] * 12),
-        )
-        for b in batches
-    ]
-    _Meter.made.clear()
-    trainer.train_epoch(
-        train_loader=loader, model=trainer.model, criterion=ce, optimizer=trainer.optimizer,
-        epoch=0, evaluator=trainer_evaluator(trainer), scheduler=trainer.scheduler,
-        color_fn=None, report=STEPS, show_scans=False,
-    )  # fmt: skip
-    losses_meter = _Meter.made[0]  # train_epoch's first meter: the loss of every batch
-    heads = 4
-    per_step = lambda rec: np.asarray(rec.values).reshape(len(batches), heads)
-    records = {
-        "loss": np.asarray(losses_meter.history),
-        "ce": per_step(ce),
-        "lovasz": per_step(trainer.ls),
-        "boundary": per_step(trainer.bd),
-        "lr": np.asarray(lrs),
-        "class_weights": trainer.loss_w.numpy(),
-    }
-    return initial, records, trainer.model
-
-
-def trainer_evaluator(trainer):
-    ioueval = sys.modules["modules.ioueval"]
-    return ioueval.iouEval(trainer.parser.get_n_classes(), "cpu", [0])
-
-
-# ------------------------------------------------------------------------------- ours
-
-
-def real_batches(kitti_root, steps: int = STEPS, batch: int = BATCH) -> list[dict]:
-    """`steps` training batches of the three shared scans, in the loader's fixed order
-    without augmentation: 64 x 64 STR views of the 64 x 2048 projection, rows 16-47."""
-    from configs import kitti
-    from rangeformer_jax.data import pipeline
-    from rangeformer_jax.models import fidnet
-
-    c = kitti.get_config("test")
-    d = c.data
-    d.root, d.train_split, d.train_frames = str(kitti_root), ("00",), (0, 3)
-    d.height, d.width, d.str_views, d.augment = 64, 2048, 32, False
-    ds, _, _ = pipeline.make_train_dataset(d, batch, seed=0, process=(0, 1))
-    out = []
-    for i in range(steps):
-        b = ds[i]
-        img = np.ascontiguousarray(b["range_image"][:, ROWS], np.float32)
-        out.append(
-            {
-                "range_image": img,
-                "label": np.ascontiguousarray(b["label"][:, ROWS], np.int32),
-                "peer_input": img[..., list(fidnet.PEER_CHANNELS)].transpose(0, 3, 1, 2),
-            }
-        )
-    return out
-
-
-def peer_config(network: str, scheduler: str):
-    """configs/kitti_cenet.py (kitti_fidnet.py) at float32, batch 2, with the same
-    shortened schedule and learning rates as `_arch` gives the trainer."""
-    import importlib
-
-    c = importlib.import_module(f"configs.kitti_{network}").get_config("variant=base")
-    c.model.dtype, c.model.remat, c.model.peer_input = "float32", False, True
-    c.optim.batch_size, c.mesh.data = BATCH, 1
-    c.optim.learning_rate *= LR_SCALE
-    s = c.schedule
-    s.min_lr *= LR_SCALE
-    if scheduler == "consine":
-        s.first_cycle_epochs = 2.0
-    else:  # senet-512.yml's "decay" group
-        s.name, s.warmup_epochs, s.lr_decay = "warmup_decay", 1.0, 0.99
-    return c
-
-
-def run_ours(config, variables, batches, mesh_devices: int = 1):
-    """Our jitted train step (the one `launch.py` runs) from `variables` over `batches`:
-    (per-step metrics, learning rates, final state)."""
-    import jax
-
-    from rangeformer_jax import models, train
-
-    model = models.build(config.model)
-    tx = train.make_optimizer(config, STEPS, STEPS_PER_EPOCH)
-    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:mesh_devices]), (train.DATA_AXIS,))
-    state = train.TrainState(
-        step=np.zeros((), np.int32),
-        params=variables["params"],
-        batch_stats=variables["batch_stats"],
-        opt_state=tx.init(variables["params"]),
-        rng=jax.random.key_data(jax.random.PRNGKey(0)),
-    )
-    shardings = jax.tree.map(
-        lambda _: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()), state
-    )
-    state = jax.device_put(state, shardings)
-    step = train.make_train_step(config, model, tx, mesh, shardings)
-    sched = train.learning_rate_schedule(config, STEPS, STEPS_PER_EPOCH)
-    metrics, lrs = [], []
-    for i, b in enumerate(batches):
-        lrs.append(float(sched(i)))
-        state, m = step(state, train.shard_batch(b, mesh))
-        metrics.append(jax.device_get(m))
-    return metrics, np.asarray(lrs), jax.device_get(state)
-
-
-def _rel(got, want) -> float:
-    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
-    return float(np.abs(got - want).max() / max(np.abs(want).max(), 1e-12))
-
-
-def _rel_steps(got, want) -> np.ndarray:
-    """Per step (leading axis): the worst relative difference."""
-    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
-    axes = tuple(range(1, got.ndim))
-    return np.abs(got - want).max(axis=axes) / np.abs(want).max(axis=axes)
-
-
-def our_records(metrics, lrs, final) -> dict:
-    """Our run in the trainer's record layout (terms [steps, heads] in its head order)."""
-    from rangeformer_jax import losses
-
-    heads = losses.head_names(4)
-    pick = lambda term: np.asarray([[m[f"{h}/{term}"] for h in heads] for m in metrics])
-    return {
-        "loss": np.asarray([m["loss"] for m in metrics]),
-        **{t: pick(t) for t in ("ce", "lovasz", "boundary")},
-        "lr": lrs,
-        "params": final.params,
-        "batch_stats": final.batch_stats,
-    }
-
-
-def trainer_final(records, trained_model, shapes) -> dict:
-    """The trainer's records with its trained weights and statistics in our layout."""
-    from rangeformer_jax.models import convert
-
-    variables, _ = convert.convert_peer(trained_model.state_dict(), shapes, strict=True)
-    return {**records, "params": variables["params"], "batch_stats": variables["batch_stats"]}
-
-
-def differences(got: dict, want: dict) -> dict:
-    """Relative differences of two runs: per step for the losses and the learning rate,
-    per tensor (flattened path -> value) for the parameters and BatchNorm statistics."""
-    import jax
-
-    def leaves(a, b):
-        rel = jax.tree.map(_rel, a, b)
-        return {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(rel)}
-
-    out = {k: _rel_steps(got[k], want[k]) for k in ("loss", "ce", "lovasz", "boundary", "lr")}
-    out["params"] = leaves(got["params"], want["params"])
-    out["batch_stats"] = leaves(got["batch_stats"], want["batch_stats"])
-    return out
-
-
-def worst(diff: dict) -> dict:
-    """The largest value of each entry of `differences`."""
-    return {k: float(max(v.values()) if isinstance(v, dict) else v.max()) for k, v in diff.items()}
-
-
-def peer_training_parity(network, scheduler, act, batches, tmp_path, monkeypatch) -> dict:
-    """CENet's trainer, the same trainer from weights perturbed by PERTURB, and our step,
-    over `batches` from the trainer's random initialisation:
-    {"ours": differences(ours, trainer), "noise": differences(perturbed, trainer)}."""
-    import jax
-    import jax.numpy as jnp
-
-    from rangeformer_jax import losses, models
-    from rangeformer_jax.models import convert
-
-    pipeline_name = {"cenet": "res", "fidnet": "fid"}[network]
-    run = lambda sub, perturb: run_cenet_trainer(
-        tmp_path / sub, monkeypatch, batches, pipeline_name, act, scheduler, perturb=perturb
-    )
-    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
-    initial, records, trained = run("a", 0.0)
-    _, records_p, trained_p = run("b", PERTURB)
-    config = peer_config(network, scheduler)
-    # the trainer's class weights are ours: 1 / (f_c + epsilon_w), 0 for the ignore class
-    ours_w = losses.resolve_class_weights(config.loss.class_weights, L.SEMANTIC_KITTI.num_classes)
-    np.testing.assert_allclose(ours_w, records["class_weights"], rtol=1e-6)
-    model = models.build(config.model)
-    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, 8, 8, 6))))
-    variables, report = convert.convert_peer(initial, shapes, strict=True)
-    assert not report.mismatched and not report.missing
-    metrics, lrs, final = run_ours(config, variables, batches)
-    theirs = trainer_final(records, trained, shapes)
-    return {
-        "ours": differences(our_records(metrics, lrs, final), theirs),
-        "noise": differences(trainer_final(records_p, trained_p, shapes), theirs),
-    }
-
-
-# Relative size of the perturbation that measures the trainer's own sensitivity. Two float32
-# implementations differ by rounding in every operation of every step, not once at the
-# start: after one step ours and the trainer's weights differ by up to 1e-4 relative on
-# tensors whose gradient is mostly cancellation (BatchNorm shifts followed by BatchNorm),
-# by 1e-7 elsewhere. A one-time change of 1e-6 is of that order, not larger.
-PERTURB = 1e-6
-# Ours may differ from the trainer by the tolerance or by this many times what a rounding-
-# level change of the trainer's own start does, whichever is larger.
-NOISE_FACTOR = 10.0
-TOLERANCE = {"loss": 1e-4, "ce": 1e-4, "lovasz": 1e-4, "boundary": 1e-4, "lr": 1e-6,
-             "params": 1e-3, "batch_stats": 1e-3}  # fmt: skip
-
-
-def assert_within(diff: dict, noise: dict) -> None:
-    """Every step and tensor of `diff` within TOLERANCE or NOISE_FACTOR x `noise`."""
-    for k, tol in TOLERANCE.items():
-        got, floor = diff[k], noise[k]
-        if isinstance(got, dict):
-            bad = {
-                n: (v, floor[n]) for n, v in got.items() if v > max(tol, NOISE_FACTOR * floor[n])
-            }
-        else:
-            limit = np.maximum(tol, NOISE_FACTOR * floor)
-            bad = {int(i): (got[i], floor[i]) for i in np.flatnonzero(got > limit)}
-        assert not bad, (k, dict(list(bad.items())[:5]))
+    if not (REFERENCE_PEERS / "cenet" / "trainer.py").is_file():
+        pytest.skip("CENet's trainer.py not found (../shared/reference/peers absent)")
+    from benchmarks import training_parity
+
+    return training_parity
 
 
 @pytest.fixture(scope="module")
-def batches(kitti_root):
-    return real_batches(kitti_root)
+def batches(parity, kitti_root):
+    return parity.real_batches(kitti_root)
 
 
-@pytest.mark.slow  # both trainers, 10 steps of the base networks
-@pytest.mark.parametrize(
-    "network, scheduler, act",
-    [("cenet", "consine", "Hardswish"), ("fidnet", "decay", "LeakyReLU")],
-)
-def test_cenet_trainer_step_for_step(network, scheduler, act, batches, tmp_path, monkeypatch):
-    """10 steps of CENet's trainer against ours: each step's loss and terms within 1e-4
-    (or 10x the trainer's own spread under a 1e-6 change of its start), the
-    learning rate equal, every parameter and BatchNorm statistic within 1e-3 (or 10x that
-    spread); the first two steps, before any divergence can build up, within 1e-5."""
-    r = peer_training_parity(network, scheduler, act, batches, tmp_path, monkeypatch)
-    print(network, "ours", worst(r["ours"]), "noise", worst(r["noise"]))
-    assert_within(r["ours"], r["noise"])
+@pytest.mark.slow  # the trainer twice and ours, 10 steps of each base network
+@pytest.mark.parametrize("network", ["cenet", "fidnet"])
+def test_the_trainer_step_for_step(parity, network, batches, tmp_path):
+    """Each step's loss and terms within 1e-4 (or 10x the trainer's own spread under a 1e-6
+    change of its start), the learning rate equal, every parameter and BatchNorm statistic
+    within 1e-3 (or 10x that spread); the first two steps, before any divergence can build
+    up, within 1e-5."""
+    scheduler, act = parity.NETWORKS[network]
+    r = parity.peer_training_parity(network, scheduler, act, batches, tmp_path)
+    print(network, "ours", parity.worst(r["ours"]), "trainer", parity.worst(r["noise"]))
+    parity.assert_within(r["ours"], r["noise"])
     assert r["ours"]["loss"][:2].max() <= 1e-5, r["ours"]["loss"]
-    # the comparison can fail: a step of the trainer moves its loss far beyond the bounds
-    assert abs(r["noise"]["loss"]).max() < 1e-2
+    # the bounds mean something: the trainer's own spread stays far below a step's change
+    assert r["noise"]["loss"].max() < 1e-2
+    assert np.isfinite(r["step_s"]["ours"]) and r["step_s"]["trainer"] > 0
+
+
+def test_the_trainer_is_served_its_own_files(parity):
+    """The trainer's imports come from the reference files while it runs, and leave no
+    trace in sys.modules after."""
+    import sys
+
+    pytest.importorskip("torch")
+    with parity._cenet_trainer_class(parity.boundary_module()) as trainer_class:
+        assert sys.modules["modules.network.ResNet"].__file__.endswith("cenet/ResNet.py")
+        assert trainer_class.__module__ == "_peer_trainer"
+        assert hasattr(trainer_class, "train_epoch")
+    assert "modules.network.ResNet" not in sys.modules and "dataset.kitti.parser" not in sys.modules

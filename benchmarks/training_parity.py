@@ -1,0 +1,543 @@
+"""Our training step against CENet's own trainer, step for step, on the shared real scans.
+
+    python benchmarks/training_parity.py            # CENet (Hardswish) and FIDNet (LeakyReLU)
+    python benchmarks/training_parity.py --networks cenet
+
+CENet's ``trainer.py`` (../shared/reference/peers/cenet, MIT, loaded unmodified with its
+network, Lovász, boundary loss and schedulers) builds the model, the class weights
+``1 / (content + epsilon_w)``, the loss of every head (``NLLLoss`` on the log of the clamped
+softmax, 1.5 Lovász, the boundary loss, ``lamda`` on the auxiliary heads), SGD with
+momentum and weight decay and the schedule from senet-512.yml's ``train`` group, and runs
+``Trainer.train_epoch`` in float32 on the CPU (its autocast and GradScaler are CUDA's:
+inactive there). CENet trains with its cosine warm restarts, FIDNet with its ``decay``
+alternative (warmupLR). Our jitted train step (``train.make_train_step``, what
+``launch.py`` runs, configured by configs/kitti_cenet.py / kitti_fidnet.py) starts from
+the trainer's random initialisation (``convert.convert_peer``) and trains on the same
+batches: 32 x 64 crops of the range images, batch 2, the loader's fixed order, no
+augmentation.
+
+What is compared: every step's loss and its terms per head, the learning rate, and after
+the last step every parameter and BatchNorm running statistic (worst relative difference
+of a tensor), against the same trainer started from weights changed by 1e-6 relative,
+which measures how far the trainer itself moves under rounding-sized changes. The
+trainer's trajectory is chaotic at senet-512.yml's learning rates (a 1e-6 change of its
+start moves its step-4 loss by 3%), so both run them x 1/1000, with the schedules' shape
+kept (3-step epochs: a warm-up, a cosine, a restart within 10 steps). What this cannot
+show: full-length training (60-100 epochs of SemanticKITTI on GPUs) and its final mIoU.
+tests/test_training_parity.py asserts the bounds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib.util
+import io
+import json
+import pathlib
+import sys
+import time
+import types
+
+import numpy as np
+import yaml
+
+try:
+    from benchmarks import common
+except ModuleNotFoundError:  # run as `python benchmarks/training_parity.py`
+    import common
+
+from rangeformer_jax.data import labels as L
+
+PEERS = common.REPO.parent / "shared" / "reference" / "peers" / "cenet"
+STEPS, BATCH = 10, 2
+STEPS_PER_EPOCH = 3  # the schedules' epochs, short enough that 10 steps see warm-up and more
+# senet-512.yml's learning rates times this. At its own rates the trainer's trajectory is
+# chaotic from the first steps (measured here: initial weights changed by 1e-6 relative move
+# its step-4 loss by 3%), so no second implementation, nor the trainer on other hardware,
+# could follow it to 1e-4; at 1/1000 of them that change moves its losses by about 1e-4
+# over 10 steps (FIDNet, the more sensitive of the two; CENet about 10x less).
+LR_SCALE = 0.001
+ROWS = slice(16, 48)  # 32 of the 64 beams: the band around the horizon
+
+
+def _torch():
+    import cv2  # noqa: F401  (CENet's trainer and boundary loss import it)
+    import torch
+
+    return torch
+
+
+def load_reference(name: str, module_name: str):
+    """A file of CENet's code base (../shared/reference/peers/cenet) imported by path."""
+    path = PEERS / name
+    if not path.is_file():
+        raise FileNotFoundError(f"reference file {common.shown(path)} not found")
+    spec = importlib.util.spec_from_file_location(module_name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def boundary_module():
+    """CENet's boundary_loss.py, loaded as is; its one_hot asks for a CUDA eye, so the
+    module sees torch with `eye` on the CPU (everything else untouched)."""
+    torch = _torch()
+    module = load_reference("boundary_loss.py", "_peer_boundary_loss")
+
+    class CpuTorch:
+        def __getattr__(self, name):
+            return getattr(torch, name)
+
+        @staticmethod
+        def eye(*args, device=None, **kwargs):
+            return torch.eye(*args, **kwargs)
+
+    module.torch = CpuTorch()
+    return module
+
+
+# ----------------------------------------------------------------------- CENet's trainer
+
+
+class _Meter:
+    """The interface of CENet's ``common/avgmeter.AverageMeter`` (not among the reference
+    files); every instance keeps the values it was given, so the test reads the loss the
+    trainer itself computed at each step."""
+
+    made: list[_Meter] = []
+
+    def __init__(self):
+        self.val = self.avg = self.sum = self.count = 0
+        self.history: list[float] = []
+        _Meter.made.append(self)
+
+    def update(self, val, n=1):
+        self.val = val
+        self.history.append(float(val))
+        self.sum += val * n
+        self.count += n
+        self.avg = self.sum / self.count
+
+
+class _Recorder:
+    """A loss module of the trainer, recording each value it returns."""
+
+    def __init__(self, fn):
+        self.fn, self.values = fn, []
+
+    def __call__(self, *args):
+        out = self.fn(*args)
+        self.values.append(float(out.detach()))
+        return out
+
+
+def _module(name: str, **attrs) -> types.ModuleType:
+    m = types.ModuleType(name)
+    m.__dict__.update(attrs)
+    return m
+
+
+@contextlib.contextmanager
+def _cenet_trainer_class(boundary_module):
+    """``trainer.Trainer``, with its imports served from the reference files while the
+    context lasts; what is not among them (CENet's average meter, its SyncBN converter,
+    TensorBoard's writer, the dataset parser) is replaced by the smallest object with the
+    interface it uses."""
+    torch = _torch()
+    served = {
+        "common": _module("common"),
+        "common.avgmeter": _module("common.avgmeter", AverageMeter=_Meter),
+        "common.sync_batchnorm": _module("common.sync_batchnorm"),
+        "common.sync_batchnorm.batchnorm": _module("bn", convert_model=lambda m: m),
+        "torch.utils.tensorboard": _module("tb", SummaryWriter=lambda **kw: None),
+        "modules": _module("modules"),
+        "modules.scheduler": _module("modules.scheduler"),
+        "modules.losses": _module("modules.losses"),
+        "modules.network": _module("modules.network"),
+        "modules.losses.boundary_loss": boundary_module,
+        "dataset": _module("dataset"),
+        "dataset.kitti": _module("dataset.kitti"),
+        "dataset.kitti.parser": _module("dataset.kitti.parser", Parser=_Parser),
+    }
+    for name, file in {
+        "modules.scheduler.warmupLR": "warmupLR.py",
+        "modules.scheduler.cosine": "cosine.py",
+        "modules.ioueval": "ioueval.py",
+        "modules.losses.Lovasz_Softmax": "Lovasz_Softmax.py",
+        "modules.network.ResNet": "ResNet.py",
+        "modules.network.Fid": "Fid.py",
+    }.items():
+        served[name] = load_reference(file, f"_peer_{name.replace('.', '_')}")
+    saved = {name: sys.modules.get(name) for name in served}
+    sys.modules.update(served)
+    try:
+        assert torch.utils is not None
+        yield load_reference("trainer.py", "_peer_trainer").Trainer
+    finally:
+        for name, module in saved.items():
+            if module is None:
+                sys.modules.pop(name, None)
+            else:
+                sys.modules[name] = module
+
+
+class _Parser:
+    """CENet's dataset parser as the trainer's constructor and train_epoch use it: class
+    count, label map, and the number of batches per epoch."""
+
+    def __init__(self, **kwargs):
+        self.learning_map = kwargs["learning_map"]
+
+    def get_n_classes(self):
+        return L.SEMANTIC_KITTI.num_classes
+
+    def to_xentropy(self, label):
+        return self.learning_map[label]
+
+    def get_train_size(self):
+        return STEPS_PER_EPOCH
+
+    def get_valid_size(self):
+        return 1
+
+
+def _data_yaml():
+    """The parts of semantic-kitti.yaml the trainer reads, from the package's copy of the
+    label facts: each train class stands for one raw id carrying its whole frequency."""
+    ls = L.SEMANTIC_KITTI
+    raw_of = ls.learning_map_inv
+    return {
+        "content": {raw_of[c]: float(ls.frequencies[c]) for c in range(ls.num_classes)},
+        "learning_map": {raw_of[c]: c for c in range(ls.num_classes)},
+        "learning_map_inv": raw_of,
+        "learning_ignore": {c: c == L.IGNORE_ID for c in range(ls.num_classes)},
+        "split": {"train": [], "valid": []},
+        "labels": {},
+        "color_map": {},
+    }
+
+
+def _arch(pipeline: str, act: str, scheduler: str):
+    """senet-512.yml with the run shortened: its ``train`` group as published, except the
+    schedule's cycle (2 epochs of 3 steps, so 10 steps cross a restart), its learning rates
+    (times LR_SCALE), the batch and what only logs (scans shown, reports)."""
+    arch = yaml.safe_load((PEERS / "senet-512.yml").read_text())
+    t = arch["train"]
+    t.update(pipeline=pipeline, act=act, scheduler=scheduler, batch_size=BATCH, max_epochs=1)
+    t.update(show_scans=False, save_scans=False, report_batch=STEPS, workers=0)
+    t["consine"]["first_cycle"] = 2
+    for group, key in (("consine", "min_lr"), ("consine", "max_lr"), ("decay", "lr")):
+        t[group][key] *= LR_SCALE
+    return arch
+
+
+def run_cenet_trainer(workdir, batches, pipeline, act, scheduler, seed=0, perturb=0.0):
+    """CENet's Trainer on `batches`: (initial state_dict, per-step records, trained model).
+    `perturb` > 0 multiplies every initial weight by 1 + perturb * N(0, 1) after the
+    initial state is taken (the trainer's own sensitivity to rounding)."""
+    torch = _torch()
+    # its prints (weights, parameter count, per-batch log lines) go nowhere: this script's
+    # own output is the table
+    quiet = contextlib.redirect_stdout(io.StringIO())
+    with _cenet_trainer_class(boundary_module()) as Trainer, quiet:
+        torch.manual_seed(seed)
+        trainer = Trainer(_arch(pipeline, act, scheduler), _data_yaml(), "", str(workdir))
+        return _train(trainer, batches, seed, perturb)
+
+
+def _train(trainer, batches, seed, perturb):
+    torch = _torch()
+    initial = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
+    if perturb:
+        g = torch.Generator().manual_seed(seed + 1)
+        with torch.no_grad():
+            for w in trainer.model.parameters():
+                w.mul_(1 + perturb * torch.randn(w.shape, generator=g))
+    ce, trainer.ls, trainer.bd = (
+        _Recorder(trainer.criterion), _Recorder(trainer.ls), _Recorder(trainer.bd),
+    )  # fmt: skip
+    lrs = []
+    step = trainer.optimizer.step
+
+    def recording_step(*args, **kwargs):
+        lrs.append(trainer.optimizer.param_groups[0]["lr"])
+        return step(*args, **kwargs)
+
+    trainer.optimizer.step = recording_step
+    loader = [
+        (
+            torch.from_numpy(np.ascontiguousarray(b["peer_input"])),
+            None,
+            torch.from_numpy(b["label"].astype(np.int64)),
+            *([None] * 12),
+        )
+        for b in batches
+    ]
+    _Meter.made.clear()
+    trainer.train_epoch(
+        train_loader=loader, model=trainer.model, criterion=ce, optimizer=trainer.optimizer,
+        epoch=0, evaluator=trainer_evaluator(trainer), scheduler=trainer.scheduler,
+        color_fn=None, report=STEPS, show_scans=False,
+    )  # fmt: skip
+    losses_meter = _Meter.made[0]  # train_epoch's first meter: the loss of every batch
+    heads = 4
+    per_step = lambda rec: np.asarray(rec.values).reshape(len(batches), heads)
+    records = {
+        "loss": np.asarray(losses_meter.history),
+        "ce": per_step(ce),
+        "lovasz": per_step(trainer.ls),
+        "boundary": per_step(trainer.bd),
+        "lr": np.asarray(lrs),
+        "class_weights": trainer.loss_w.numpy(),
+        "step_s": np.asarray(trainer.batch_time_t.history),  # its own per-batch timer
+    }
+    return initial, records, trainer.model
+
+
+def trainer_evaluator(trainer):
+    ioueval = sys.modules["modules.ioueval"]
+    return ioueval.iouEval(trainer.parser.get_n_classes(), "cpu", [0])
+
+
+# ------------------------------------------------------------------------------- ours
+
+
+def real_batches(kitti_root, steps: int = STEPS, batch: int = BATCH) -> list[dict]:
+    """`steps` training batches of the three shared scans, in the loader's fixed order
+    without augmentation: 64 x 64 STR views of the 64 x 2048 projection, rows 16-47."""
+    from configs import kitti
+    from rangeformer_jax.data import pipeline
+    from rangeformer_jax.models import fidnet
+
+    c = kitti.get_config("test")
+    d = c.data
+    d.root, d.train_split, d.train_frames = str(kitti_root), ("00",), (0, 3)
+    d.height, d.width, d.str_views, d.augment = 64, 2048, 32, False
+    ds, _, _ = pipeline.make_train_dataset(d, batch, seed=0, process=(0, 1))
+    out = []
+    for i in range(steps):
+        b = ds[i]
+        img = np.ascontiguousarray(b["range_image"][:, ROWS], np.float32)
+        out.append(
+            {
+                "range_image": img,
+                "label": np.ascontiguousarray(b["label"][:, ROWS], np.int32),
+                "peer_input": img[..., list(fidnet.PEER_CHANNELS)].transpose(0, 3, 1, 2),
+            }
+        )
+    return out
+
+
+def peer_config(network: str, scheduler: str):
+    """configs/kitti_cenet.py (kitti_fidnet.py) at float32, batch 2, with the same
+    shortened schedule and learning rates as `_arch` gives the trainer."""
+    import importlib
+
+    c = importlib.import_module(f"configs.kitti_{network}").get_config("variant=base")
+    c.model.dtype, c.model.remat, c.model.peer_input = "float32", False, True
+    c.optim.batch_size, c.mesh.data = BATCH, 1
+    c.optim.learning_rate *= LR_SCALE
+    s = c.schedule
+    s.min_lr *= LR_SCALE
+    if scheduler == "consine":
+        s.first_cycle_epochs = 2.0
+    else:  # senet-512.yml's "decay" group
+        s.name, s.warmup_epochs, s.lr_decay = "warmup_decay", 1.0, 0.99
+    return c
+
+
+def run_ours(config, variables, batches, mesh_devices: int = 1):
+    """Our jitted train step (the one `launch.py` runs) from `variables` over `batches`:
+    (per-step metrics, learning rates, final state)."""
+    import jax
+
+    from rangeformer_jax import models, train
+
+    model = models.build(config.model)
+    tx = train.make_optimizer(config, STEPS, STEPS_PER_EPOCH)
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:mesh_devices]), (train.DATA_AXIS,))
+    state = train.TrainState(
+        step=np.zeros((), np.int32),
+        params=variables["params"],
+        batch_stats=variables["batch_stats"],
+        opt_state=tx.init(variables["params"]),
+        rng=jax.random.key_data(jax.random.PRNGKey(0)),
+    )
+    shardings = jax.tree.map(
+        lambda _: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()), state
+    )
+    state = jax.device_put(state, shardings)
+    step = train.make_train_step(config, model, tx, mesh, shardings)
+    sched = train.learning_rate_schedule(config, STEPS, STEPS_PER_EPOCH)
+    metrics, lrs, seconds = [], [], []
+    for i, b in enumerate(batches):
+        lrs.append(float(sched(i)))
+        t0 = time.perf_counter()
+        state, m = step(state, train.shard_batch(b, mesh))
+        metrics.append(jax.device_get(m))
+        seconds.append(time.perf_counter() - t0)
+    return metrics, np.asarray(lrs), jax.device_get(state), np.asarray(seconds)
+
+
+def _rel(got, want) -> float:
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    return float(np.abs(got - want).max() / max(np.abs(want).max(), 1e-12))
+
+
+def _rel_steps(got, want) -> np.ndarray:
+    """Per step (leading axis): the worst relative difference."""
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    axes = tuple(range(1, got.ndim))
+    return np.abs(got - want).max(axis=axes) / np.abs(want).max(axis=axes)
+
+
+def our_records(metrics, lrs, final, seconds) -> dict:
+    """Our run in the trainer's record layout (terms [steps, heads] in its head order)."""
+    from rangeformer_jax import losses
+
+    heads = losses.head_names(4)
+    pick = lambda term: np.asarray([[m[f"{h}/{term}"] for h in heads] for m in metrics])
+    return {
+        "loss": np.asarray([m["loss"] for m in metrics]),
+        **{t: pick(t) for t in ("ce", "lovasz", "boundary")},
+        "lr": lrs,
+        "params": final.params,
+        "batch_stats": final.batch_stats,
+        "step_s": seconds,
+    }
+
+
+def trainer_final(records, trained_model, shapes) -> dict:
+    """The trainer's records with its trained weights and statistics in our layout."""
+    from rangeformer_jax.models import convert
+
+    variables, _ = convert.convert_peer(trained_model.state_dict(), shapes, strict=True)
+    return {**records, "params": variables["params"], "batch_stats": variables["batch_stats"]}
+
+
+def differences(got: dict, want: dict) -> dict:
+    """Relative differences of two runs: per step for the losses and the learning rate,
+    per tensor (flattened path -> value) for the parameters and BatchNorm statistics."""
+    import jax
+
+    def leaves(a, b):
+        rel = jax.tree.map(_rel, a, b)
+        return {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(rel)}
+
+    out = {k: _rel_steps(got[k], want[k]) for k in ("loss", "ce", "lovasz", "boundary", "lr")}
+    out["params"] = leaves(got["params"], want["params"])
+    out["batch_stats"] = leaves(got["batch_stats"], want["batch_stats"])
+    return out
+
+
+def worst(diff: dict) -> dict:
+    """The largest value of each entry of `differences`."""
+    return {k: float(max(v.values()) if isinstance(v, dict) else v.max()) for k, v in diff.items()}
+
+
+def peer_training_parity(network, scheduler, act, batches, workdir) -> dict:
+    """CENet's trainer, the same trainer from weights perturbed by PERTURB, and our step,
+    over `batches` from the trainer's random initialisation:
+    {"ours": differences(ours, trainer), "noise": differences(perturbed, trainer)}."""
+    import jax
+    import jax.numpy as jnp
+
+    from rangeformer_jax import losses, models
+    from rangeformer_jax.models import convert
+
+    pipeline_name = {"cenet": "res", "fidnet": "fid"}[network]
+    run = lambda sub, perturb: run_cenet_trainer(
+        workdir / sub, batches, pipeline_name, act, scheduler, perturb=perturb
+    )
+    (workdir / "a").mkdir(parents=True), (workdir / "b").mkdir()
+    initial, records, trained = run("a", 0.0)
+    _, records_p, trained_p = run("b", PERTURB)
+    config = peer_config(network, scheduler)
+    # the trainer's class weights are ours: 1 / (f_c + epsilon_w), 0 for the ignore class
+    ours_w = losses.resolve_class_weights(config.loss.class_weights, L.SEMANTIC_KITTI.num_classes)
+    np.testing.assert_allclose(ours_w, records["class_weights"], rtol=1e-6)
+    model = models.build(config.model)
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), jnp.zeros((1, 8, 8, 6))))
+    variables, report = convert.convert_peer(initial, shapes, strict=True)
+    assert not report.mismatched and not report.missing
+    ours = our_records(*run_ours(config, variables, batches))
+    theirs = trainer_final(records, trained, shapes)
+    return {
+        "ours": differences(ours, theirs),
+        "noise": differences(trainer_final(records_p, trained_p, shapes), theirs),
+        # the first step of each includes compiling (ours) or allocator warm-up (torch)
+        "step_s": {"ours": float(np.median(ours["step_s"][1:])),
+                   "trainer": float(np.median(records["step_s"][1:]))},
+    }  # fmt: skip
+
+
+# Relative size of the perturbation that measures the trainer's own sensitivity. Two float32
+# implementations differ by rounding in every operation of every step, not once at the
+# start: after one step ours and the trainer's weights differ by up to 1e-4 relative on
+# tensors whose gradient is mostly cancellation (BatchNorm shifts followed by BatchNorm),
+# by 1e-7 elsewhere. A one-time change of 1e-6 is of that order, not larger.
+PERTURB = 1e-6
+# Ours may differ from the trainer by the tolerance or by this many times what a rounding-
+# level change of the trainer's own start does, whichever is larger.
+NOISE_FACTOR = 10.0
+TOLERANCE = {"loss": 1e-4, "ce": 1e-4, "lovasz": 1e-4, "boundary": 1e-4, "lr": 1e-6,
+             "params": 1e-3, "batch_stats": 1e-3}  # fmt: skip
+
+
+def assert_within(diff: dict, noise: dict) -> None:
+    """Every step and tensor of `diff` within TOLERANCE or NOISE_FACTOR x `noise`."""
+    for k, tol in TOLERANCE.items():
+        got, floor = diff[k], noise[k]
+        if isinstance(got, dict):
+            bad = {
+                n: (v, floor[n]) for n, v in got.items() if v > max(tol, NOISE_FACTOR * floor[n])
+            }
+        else:
+            limit = np.maximum(tol, NOISE_FACTOR * floor)
+            bad = {int(i): (got[i], floor[i]) for i in np.flatnonzero(got > limit)}
+        assert not bad, (k, dict(list(bad.items())[:5]))
+
+
+NETWORKS = {"cenet": ("consine", "Hardswish"), "fidnet": ("decay", "LeakyReLU")}
+
+
+def main(argv=None) -> int:
+    import tempfile
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--networks", default=",".join(NETWORKS))
+    p.add_argument("--json", default="", help="also write the results here")
+    a = p.parse_args(argv)
+    root = common.kitti_root()
+    if not root.is_dir() or not PEERS.is_dir():
+        raise SystemExit(f"needs {common.shown(root)} and {common.shown(PEERS)}")
+    batches = real_batches(root)
+    print(f"{STEPS} steps, batch {BATCH}, 32x64 crops of the shared scans, float32, CPU")
+    print(
+        "| network | schedule | worst loss | worst term | worst param | worst BN stat "
+        "| trainer itself (loss, param) | ours ms/step | trainer ms/step |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
+    rows = {}
+    for net in a.networks.split(","):
+        scheduler, act = NETWORKS[net]
+        with tempfile.TemporaryDirectory() as tmp:
+            r = peer_training_parity(net, scheduler, act, batches, pathlib.Path(tmp))
+        w, n = worst(r["ours"]), worst(r["noise"])
+        term = max(w[k] for k in ("ce", "lovasz", "boundary"))
+        print(
+            f"| {net} ({act}) | {scheduler} | {w['loss']:.1e} | {term:.1e} | "
+            f"{w['params']:.1e} | {w['batch_stats']:.1e} | {n['loss']:.1e}, "
+            f"{n['params']:.1e} | {1e3 * r['step_s']['ours']:.0f} | "
+            f"{1e3 * r['step_s']['trainer']:.0f} |",
+            flush=True,
+        )
+        rows[net] = {"ours": w, "noise": n, "step_s": r["step_s"]}
+    if a.json:
+        pathlib.Path(a.json).write_text(json.dumps(rows, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
