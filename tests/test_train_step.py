@@ -1,6 +1,7 @@
-"""The train step: 1 device == 8 devices (sharded jit) == 8 devices (pmap), compiled once,
-OneCycle shape, optimizer masks, config validation. (That the step compiles once over
-batches is checked by test_train_loop's dispatch test, on the shared run's program.)"""
+"""The train step: 1 device == 8 devices (sharded jit, 3 steps of RangeFormer's and CENet's
+recipes) == 8 devices (pmap), compiled once, OneCycle shape, optimizer masks, config
+validation. (That the step compiles once over batches is checked by test_train_loop's
+dispatch test, on the shared run's program.)"""
 
 import functools
 import pathlib
@@ -59,15 +60,12 @@ def _run_mesh(config, model, tx, n_devices, batch, steps=1):
     return jax.device_get(state), jax.device_get(m)
 
 
-@pytest.mark.slow  # three compiles of the train step
-def test_one_device_equals_eight_devices_and_pmap(setup):
+@pytest.mark.slow  # two compiles of the train step
+def test_one_device_equals_pmap(setup):
+    """(1 device against the sharded jit on 8: the recipes' trajectory test below.)"""
     config, model, tx = setup
     batch = fake_batch()
     s1, m1 = _run_mesh(config, model, tx, 1, batch)
-    s8, m8 = _run_mesh(config, model, tx, 8, batch)
-    chex.assert_trees_all_close(s1.params, s8.params, atol=1e-5, rtol=1e-5)
-    chex.assert_trees_all_close(s1.batch_stats, s8.batch_stats, atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(m1["loss"], m8["loss"], rtol=1e-5)
 
     # pmap: the model reduces BatchNorm statistics over the axis, the step all-gathers
     # outputs and averages gradients.
@@ -107,17 +105,20 @@ def recipe_config(network: str):
     return c
 
 
-@pytest.mark.slow  # two compiles of each recipe's step, 10 steps each
+@pytest.mark.slow  # two compiles of each recipe's step
 @pytest.mark.parametrize("network", ["rangeformer", "cenet"])
 def test_eight_devices_follow_the_one_device_trajectory(network):
-    """10 steps of a recipe's step sharded over 8 devices (BatchNorm statistics of the global
+    """3 steps of a recipe's step sharded over 8 devices (BatchNorm statistics of the global
     batch, as the sharded jit computes them) against 1 device: every step's loss within
-    1e-4, every parameter and BatchNorm statistic within 1e-3 of the tensor's scale."""
-    steps = 10
+    1e-4, every parameter and BatchNorm statistic within 1e-3 of the tensor's scale.
+    (3 steps of 8 x 32 images: a sharded step on 8 fake CPU devices runs about 50x slower
+    than on one, and what is compared does not depend on the length or the size.)"""
+    steps, h, w = 3, 8, 32
     c = recipe_config(network)
+    c.data.height, c.data.width = h, w
     model = models.build(c.model)
     tx = train.make_optimizer(c, steps, steps_per_epoch=3)
-    batches = [fake_batch(seed=i) for i in range(steps)]
+    batches = [fake_batch(h=h, w=w, seed=i) for i in range(steps)]
 
     def run(n):
         cfg = c.copy_and_resolve_references()

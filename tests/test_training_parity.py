@@ -22,9 +22,15 @@ def parity():
     pytest.importorskip("cv2", reason="CENet's trainer and boundary loss import cv2")
     if not (REFERENCE_PEERS / "cenet" / "trainer.py").is_file():
         pytest.skip("CENet's trainer.py not found (../shared/reference/peers absent)")
+    import torch
+
     from benchmarks import training_parity
 
-    return training_parity
+    # two xdist workers share the two cores: one torch thread each (jax's own are per worker)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield training_parity
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
