@@ -61,6 +61,12 @@ def _check_pair(logits_or_probs: jax.Array, labels: jax.Array, what: str) -> Non
         )
 
 
+def _real(x: jax.Array):
+    """The dtype losses compute in: float32, or the input's where it is wider (float64
+    under jax's x64 mode, for finite-difference checks)."""
+    return jnp.promote_types(x.dtype, jnp.float32)
+
+
 def _valid(labels: jax.Array, ignore_id: int) -> jax.Array:
     return labels != ignore_id
 
@@ -95,7 +101,7 @@ def cross_entropy(
     floor adds −log(prob_min) and no gradient.
     """
     _check_pair(logits, labels, "cross_entropy logits")
-    logits = logits.astype(jnp.float32)
+    logits = logits.astype(_real(logits))
     num_classes = logits.shape[-1]
     valid = _valid(labels, ignore_id)
     safe_labels = jnp.where(valid, labels, 0)
@@ -104,9 +110,9 @@ def cross_entropy(
         logp = jnp.maximum(logp, math.log(prob_min))
     nll = -jnp.take_along_axis(logp, safe_labels[..., None], axis=-1)[..., 0]
     if class_weights is None:
-        w = valid.astype(jnp.float32)
+        w = valid.astype(logits.dtype)
     else:
-        cw = jnp.asarray(class_weights, jnp.float32)
+        cw = jnp.asarray(class_weights, logits.dtype)
         if cw.shape != (num_classes,):
             raise ValueError(
                 f"cross_entropy class_weights: expected shape ({num_classes},), got {cw.shape}"
@@ -130,9 +136,10 @@ def dice_loss_from_probs(
     """
     _check_pair(probs, labels, "dice probs")
     num_classes = probs.shape[-1]
-    valid = _valid(labels, ignore_id)[..., None].astype(jnp.float32)
-    p = probs.astype(jnp.float32) * valid
-    y = jax.nn.one_hot(labels, num_classes, dtype=jnp.float32) * valid
+    dtype = _real(probs)
+    valid = _valid(labels, ignore_id)[..., None].astype(dtype)
+    p = probs.astype(dtype) * valid
+    y = jax.nn.one_hot(labels, num_classes, dtype=dtype) * valid
     inter = jnp.sum(p * y, axis=(0, 1, 2))
     total = jnp.sum(p, axis=(0, 1, 2)) + jnp.sum(y, axis=(0, 1, 2))
     per_class = 1.0 - (2.0 * inter + smooth) / (total + smooth)
@@ -168,14 +175,17 @@ def lovasz_softmax_from_probs(
     num_classes = probs.shape[-1]
     classes = _non_ignore(num_classes, ignore_id)
     n = int(np.prod(labels.shape))
-    p = probs.astype(jnp.float32).reshape(n, num_classes)[:, classes].T  # [K, N]
+    dtype = _real(probs)
+    p = probs.astype(dtype).reshape(n, num_classes)[:, classes].T  # [K, N]
     lab = labels.reshape(n)
     valid = _valid(lab, ignore_id)[None, :]
     fg = (lab[None, :] == jnp.asarray(classes)[:, None]) & valid  # [K, N]
-    errors = jnp.abs(fg.astype(jnp.float32) - p)
+    errors = jnp.abs(fg.astype(dtype) - p)
     # Ascending order of key = descending error, foreground before background at equal
     # error, ignored (key 2^32 − 1, above any valid key) last.
-    bits = jax.lax.bitcast_convert_type(jax.lax.stop_gradient(errors), jnp.uint32)
+    # (float32 bits under x64 too: pixels within a float32 rounding share one key)
+    key_errors = jax.lax.stop_gradient(errors).astype(jnp.float32)
+    bits = jax.lax.bitcast_convert_type(key_errors, jnp.uint32)
     packed = (bits << 2) | jnp.where(fg, 2, 1).astype(jnp.uint32)
     keys = jnp.where(valid, jnp.uint32(0xFFFFFFFE) - packed, jnp.uint32(0xFFFFFFFF))
     keys_sorted = jax.lax.sort(keys, dimension=1)
@@ -183,8 +193,8 @@ def lovasz_softmax_from_probs(
     fg_sorted = ((code_sorted & 3) == 2).astype(jnp.int32)
     bg_sorted = ((code_sorted & 3) == 1).astype(jnp.int32)
     gts = jnp.sum(fg_sorted, axis=1, keepdims=True)
-    inter = (gts - jnp.cumsum(fg_sorted, axis=1)).astype(jnp.float32)
-    union = (gts + jnp.cumsum(bg_sorted, axis=1)).astype(jnp.float32)
+    inter = (gts - jnp.cumsum(fg_sorted, axis=1)).astype(dtype)
+    union = (gts + jnp.cumsum(bg_sorted, axis=1)).astype(dtype)
     jac = 1.0 - _safe_div(inter, union)  # jac[i]: J after the first i + 1 pixels
     # Pixels of one key hold ranks lo..hi-1; their weights telescope to
     # jac[hi-1] − jac[lo-1] (jac[-1] = 0). hi by binary search of the pixel's key, lo
@@ -199,9 +209,9 @@ def lovasz_softmax_from_probs(
     lo = jnp.take_along_axis(run_start, jnp.maximum(hi - 1, 0), 1)
     jac0 = jnp.concatenate([jnp.zeros_like(jac[:, :1]), jac], axis=1)  # jac0[i] = jac[i-1]
     block = jnp.take_along_axis(jac0, hi, 1) - jnp.take_along_axis(jac0, lo, 1)
-    weight = jnp.where(valid, block / jnp.maximum(hi - lo, 1).astype(jnp.float32), 0.0)
+    weight = jnp.where(valid, block / jnp.maximum(hi - lo, 1).astype(dtype), 0.0)
     per_class = jnp.sum(errors * jax.lax.stop_gradient(weight), axis=1)
-    present = (gts[:, 0] > 0).astype(jnp.float32)
+    present = (gts[:, 0] > 0).astype(dtype)
     return _safe_div(jnp.sum(per_class * present), jnp.sum(present))
 
 
@@ -241,9 +251,10 @@ def boundary_loss_from_probs(
     if theta0 < 1 or theta0 % 2 == 0 or (theta is not None and (theta < 1 or theta % 2 == 0)):
         raise ValueError(f"boundary loss: theta0={theta0}, theta={theta} must be odd and >= 1")
     num_classes = probs.shape[-1]
-    valid = _valid(labels, ignore_id)[..., None].astype(jnp.float32)
-    p = probs.astype(jnp.float32) * valid
-    y = jax.nn.one_hot(labels, num_classes, dtype=jnp.float32) * valid
+    dtype = _real(probs)
+    valid = _valid(labels, ignore_id)[..., None].astype(dtype)
+    p = probs.astype(dtype) * valid
+    y = jax.nn.one_hot(labels, num_classes, dtype=dtype) * valid
 
     def bnd(x):
         return _maxpool(1.0 - x, theta0) - (1.0 - x)
@@ -255,7 +266,7 @@ def boundary_loss_from_probs(
     rec = jnp.sum(pb_ext * gb, axes) / (jnp.sum(gb, axes) + _EPS)
     bf1 = 2.0 * prec * rec / (prec + rec + _EPS)
     classes = _non_ignore(num_classes, ignore_id)
-    has = (jnp.sum(gb, axes) > 0)[:, classes].astype(jnp.float32)
+    has = (jnp.sum(gb, axes) > 0)[:, classes].astype(dtype)
     return _safe_div(jnp.sum((1.0 - bf1[:, classes]) * has), jnp.sum(has))
 
 
@@ -271,8 +282,8 @@ def cenet_boundary_loss_from_probs(
     _check_pair(probs, labels, "boundary probs")
     if theta0 < 1 or theta0 % 2 == 0:
         raise ValueError(f"boundary loss: theta0={theta0} must be odd and >= 1")
-    p = probs.astype(jnp.float32)
-    y = jax.nn.one_hot(labels, p.shape[-1], dtype=jnp.float32)
+    p = probs.astype(_real(probs))
+    y = jax.nn.one_hot(labels, p.shape[-1], dtype=p.dtype)
     gb = _maxpool(1.0 - y, theta0) - (1.0 - y)
     pb = _maxpool(1.0 - p, theta0) - (1.0 - p)
     eps, axes = 1e-7, (1, 2)
@@ -332,7 +343,7 @@ def head_losses(
     cfg = _resolve_config(loss_config)
     ignore_id = cfg["ignore_id"]
     _check_pair(logits, labels, "head logits")
-    probs = jax.nn.softmax(logits.astype(jnp.float32), axis=-1)
+    probs = jax.nn.softmax(logits.astype(_real(logits)), axis=-1)
     out = {}
     if cfg["ce_weight"]:
         out["ce"] = cross_entropy(logits, labels, class_weights, ignore_id, cfg["ce_prob_min"])
@@ -437,10 +448,10 @@ def panoptic_loss(
             f"panoptic_loss: targets heatmap {heatmap_target.shape} / offset "
             f"{offset_target.shape} do not match thing_mask {thing_mask.shape}"
         )
-    m = thing_mask.astype(jnp.float32)
+    m = thing_mask.astype(_real(outputs["heatmap"]))
     count = jnp.sum(m)
-    hm_err = (hm[..., 0].astype(jnp.float32) - heatmap_target) ** 2
-    off_err = jnp.sum(jnp.abs(off.astype(jnp.float32) - offset_target), axis=-1)
+    hm_err = (hm[..., 0].astype(m.dtype) - heatmap_target) ** 2
+    off_err = jnp.sum(jnp.abs(off.astype(m.dtype) - offset_target), axis=-1)
     hm_loss = _safe_div(jnp.sum(hm_err * m), count)
     off_loss = _safe_div(jnp.sum(off_err * m), count)
     total = cfg["heatmap_weight"] * hm_loss + cfg["offset_weight"] * off_loss

@@ -66,3 +66,70 @@ def test_the_trainer_is_served_its_own_files(parity):
         assert trainer_class.__module__ == "_peer_trainer"
         assert hasattr(trainer_class, "train_epoch")
     assert "modules.network.ResNet" not in sys.modules and "dataset.kitti.parser" not in sys.modules
+
+
+def test_whole_loss_gradient_equals_float64_central_differences(batches):
+    """Where no original trainer exists: REM (Linear -> BatchNorm in train mode -> GELU,
+    three times), the dice and boundary terms on all five heads beside CE and Lovász, and
+    the panoptic heatmap and offset losses. In float64, the gradient of the whole loss
+    (train.compute_loss with the default loss group, panoptic terms included) with respect to REM's
+    parameters and to every head's output equals central differences along random
+    directions to 1e-6 relative. Labels: a crop of a real scan's range image; the five
+    heads read REM's features through fixed random 1x1 maps."""
+    import jax
+    import jax.numpy as jnp
+
+    from rangeformer_jax import config as config_lib
+    from rangeformer_jax import train
+    from rangeformer_jax.data import labels as L
+    from rangeformer_jax.models import rangeformer
+
+    loss_cfg = config_lib.loss_config()  # the default group: every term on every head
+    assert len(loss_cfg.head_weights) == 5 and loss_cfg.dice_weight and loss_cfg.boundary_weight
+    assert loss_cfg.heatmap_weight and loss_cfg.offset_weight
+    k = L.SEMANTIC_KITTI.num_classes
+    rng = np.random.default_rng(0)
+    x_np = batches[0]["range_image"][:, :16, :32]
+    label = batches[0]["label"][:, :16, :32]
+    with jax.enable_x64(True):
+        x = jnp.asarray(x_np, jnp.float64)
+        rem = rangeformer.RangeEmbedding(dtype=jnp.float64, param_dtype=jnp.float64)
+        v = rem.init(jax.random.key(0), x, False)
+        readout = jnp.asarray(rng.normal(size=(5, 128, k)) / np.sqrt(128))
+        targets = {
+            "label": jnp.asarray(label),
+            "heatmap": jnp.asarray(rng.random(label.shape)),
+            "offset": jnp.asarray(rng.normal(size=(*label.shape, 2))),
+            # (the crop has no thing class: a random third of its labelled pixels)
+            "thing_mask": jnp.asarray((rng.random(label.shape) < 0.3) & (label > 0)),
+        }
+        assert bool(targets["thing_mask"].any())
+
+        def loss(params, outs):
+            f, _ = rem.apply(
+                {"params": params, "batch_stats": v["batch_stats"]}, x, True,
+                mutable=["batch_stats"],
+            )  # fmt: skip
+            heads = [f @ readout[i] + outs["logits"][i] for i in range(5)]
+            out = {"logits": heads[0], "aux_logits": tuple(heads[1:]),
+                   "heatmap": outs["heatmap"], "offset": outs["offset"]}  # fmt: skip
+            return train.compute_loss(out, targets, loss_cfg, panoptic=True)[0]
+
+        outs = {
+            "logits": jnp.asarray(rng.normal(size=(5, *label.shape, k))),
+            "heatmap": jnp.asarray(rng.random((*label.shape, 1))),
+            "offset": jnp.asarray(rng.normal(size=(*label.shape, 2))),
+        }
+        args = (v["params"], outs)
+        grads = jax.grad(loss, argnums=(0, 1))(*args)
+        leaves, tree = jax.tree.flatten(args)
+        for seed in range(3):
+            r = np.random.default_rng(seed + 10)
+            d = tree.unflatten([jnp.asarray(r.normal(size=a.shape)) for a in leaves])
+            # small enough that no Lovász order or max-pool winner changes along the step
+            eps = 1e-6
+            moved = [jax.tree.map(lambda a, b, t=t: a + t * b, args, d) for t in (eps, -eps)]
+            fd = (loss(*moved[0]) - loss(*moved[1])) / (2 * eps)
+            pairs = zip(jax.tree.leaves(grads), jax.tree.leaves(d), strict=True)
+            exact = sum(jnp.vdot(g, u) for g, u in pairs)
+            assert abs(float(fd) - float(exact)) <= 1e-6 * abs(float(exact)), (seed, fd, exact)
