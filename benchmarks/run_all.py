@@ -218,7 +218,8 @@ BENCHES = (
         "Training parity: our step against CENet's trainer, step for step (CPU)",
         (),
         ("--networks", "cenet"),
-        "CENet's own trainer.py (its network, class weights, every head's loss, SGD and "
+        "Where an original trainer exists, CENet's own trainer.py (its network, class weights, "
+        "every head's loss, SGD and "
         "schedule from senet-512.yml, float32 on the CPU) against our jitted train step "
         "(configs/kitti_cenet.py / kitti_fidnet.py) for 10 steps from the trainer's random "
         "initialisation, on 32x64 crops of the shared real scans, batch 2: the worst "
@@ -228,7 +229,14 @@ BENCHES = (
         "so both run them x 1/1000), and the time per training step of each. The worst "
         "parameter tensors are BatchNorm shifts, whose gradient is mostly cancellation (a "
         "shift followed by a convolution and another BatchNorm): the trainer's own spread "
-        "is as large there. It cannot show full-length training or its final mIoU.",
+        "is as large there. RangeFormer's encoder + semantic head (test variant) against "
+        "Hugging Face's SegFormer of the same configuration trained by our recipe in "
+        "PyTorch (AdamW, OneCycleLR, clipping, weighted CE + 1.5 x Berman's Lovász) at "
+        "configs/kitti.py's rates; parameters the trained function does not see (key "
+        "biases, the head's linear biases before its BatchNorm) left out. Where no original "
+        "exists (REM, dice and boundary on five heads, panoptic losses), "
+        "tests/test_training_parity.py checks the whole loss's gradient against float64 "
+        "central differences. It cannot show full-length training or its final mIoU.",
         "Paper Table 1 (full training): CENet w/ STR 65.8, FIDNet w/ STR 60.1 test mIoU.",
         backend="cpu",
     ),

@@ -416,16 +416,27 @@ def trainer_final(records, trained_model, shapes) -> dict:
     return {**records, "params": variables["params"], "batch_stats": variables["batch_stats"]}
 
 
+# Parameters the trained function does not see, left out of the comparison: their gradient
+# is zero up to rounding, which AdamW normalises into lr-sized steps of either sign, so no
+# two implementations agree on them. The attention's key bias adds q.b to every logit of a
+# query, which the softmax over keys removes; the SegFormer head's per-stage linear biases
+# (and the last stage's LayerNorm shift before them) reach a train-mode BatchNorm through
+# linear maps only, as per-channel constants, which it subtracts.
+FUNCTION_BLIND = ("['key']['bias']", "['decoder']['linear_c_", "['encoder']['norm_3']['bias']")
+
+
 def differences(got: dict, want: dict) -> dict:
     """Relative differences of two runs: per step for the losses and the learning rate,
     per tensor (flattened path -> value) for the parameters and BatchNorm statistics."""
     import jax
 
     def leaves(a, b):
-        rel = jax.tree.map(_rel, a, b)
-        return {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(rel)}
+        rel = jax.tree_util.tree_leaves_with_path(jax.tree.map(_rel, a, b))
+        named = {jax.tree_util.keystr(k): v for k, v in rel}
+        return {k: v for k, v in named.items() if not any(b in k for b in FUNCTION_BLIND)}
 
-    out = {k: _rel_steps(got[k], want[k]) for k in ("loss", "ce", "lovasz", "boundary", "lr")}
+    steps = [k for k in ("loss", "ce", "lovasz", "boundary", "lr") if k in got and k in want]
+    out = {k: _rel_steps(got[k], want[k]) for k in steps}
     out["params"] = leaves(got["params"], want["params"])
     out["batch_stats"] = leaves(got["batch_stats"], want["batch_stats"])
     return out
@@ -481,13 +492,16 @@ PERTURB = 1e-6
 # Ours may differ from the trainer by the tolerance or by this many times what a rounding-
 # level change of the trainer's own start does, whichever is larger.
 NOISE_FACTOR = 10.0
-TOLERANCE = {"loss": 1e-4, "ce": 1e-4, "lovasz": 1e-4, "boundary": 1e-4, "lr": 1e-6,
+# lr: the schedules are float32 functions of the step (OneCycle's cosines: 2e-6 relative)
+TOLERANCE = {"loss": 1e-4, "ce": 1e-4, "lovasz": 1e-4, "boundary": 1e-4, "lr": 1e-5,
              "params": 1e-3, "batch_stats": 1e-3}  # fmt: skip
 
 
 def assert_within(diff: dict, noise: dict) -> None:
     """Every step and tensor of `diff` within TOLERANCE or NOISE_FACTOR x `noise`."""
     for k, tol in TOLERANCE.items():
+        if k not in diff:
+            continue
         got, floor = diff[k], noise[k]
         if isinstance(got, dict):
             bad = {
@@ -499,14 +513,191 @@ def assert_within(diff: dict, noise: dict) -> None:
         assert not bad, (k, dict(list(bad.items())[:5]))
 
 
+# ------------------------------------------------------------------ RangeFormer vs SegFormer
+
+
+def segformer_config(network_variant: str = "test"):
+    """configs/kitti.py's recipe (AdamW, OneCycle with beta1 cycled, clipping) for our
+    encoder + semantic head at float32, without dropout or drop path (HF's SegFormer of the
+    same configuration has them off too), LayerNorm eps 1e-5 as HF's, and the loss the
+    SegFormer comparison can share: weighted CE + 1.5 Lovász on the main head."""
+    from configs import kitti
+
+    c = kitti.get_config(network_variant)
+    c.model.dtype, c.model.remat = "float32", False
+    c.model.overrides = {"drop_path_rate": 0.0, "head_dropout": 0.0, "block_epsilon": 1e-5}
+    c.optim.batch_size, c.mesh.data = BATCH, 1
+    c.loss.dice_weight, c.loss.boundary_weight = 0.0, 0.0
+    c.loss.head_weights = (1.0,)
+    return c
+
+
+def _segformer(config, seed: int, perturb: float):
+    """Hugging Face's SegformerForSemanticSegmentation with our variant's configuration
+    (convert.segformer_config_kwargs), dropout and drop path 0, in train mode."""
+    import torch
+    from transformers import SegformerConfig, SegformerForSemanticSegmentation
+
+    from rangeformer_jax.models import convert
+
+    kw = convert.segformer_config_kwargs(config.model.variant, L.SEMANTIC_KITTI.num_classes)
+    zero = dict(hidden_dropout_prob=0.0, attention_probs_dropout_prob=0.0,
+                classifier_dropout_prob=0.0, drop_path_rate=0.0)  # fmt: skip
+    torch.manual_seed(seed)
+    net = SegformerForSemanticSegmentation(SegformerConfig(**kw, **zero)).train()
+    initial = {k: v.detach().clone() for k, v in net.state_dict().items()}
+    if perturb:
+        g = torch.Generator().manual_seed(seed + 1)
+        with torch.no_grad():
+            for w in net.parameters():
+                w.mul_(1 + perturb * torch.randn(w.shape, generator=g))
+    return net, initial
+
+
+def run_segformer(config, feats, batches, seed=0, perturb=0.0):
+    """The recipe in PyTorch: AdamW (weight decay on tensors of 2+ dimensions, as our
+    optimizer's mask), OneCycleLR with its momentum cycling, clip_grad_norm_, weighted
+    cross-entropy (ignore class 0) + 1.5 x Berman's Lovász-softmax (CENet's copy of it)."""
+    torch = _torch()
+    lovasz = load_reference("Lovasz_Softmax.py", "_peer_lovasz").Lovasz_softmax(ignore=0)
+    net, initial = _segformer(config, seed, perturb)
+    o, s = config.optim, config.schedule
+    named = list(net.named_parameters())
+    groups = [
+        {"params": [p for _, p in named if p.ndim > 1], "weight_decay": o.weight_decay},
+        {"params": [p for _, p in named if p.ndim <= 1], "weight_decay": 0.0},
+    ]
+    opt = torch.optim.AdamW(groups, lr=o.learning_rate, betas=(o.b1, o.b2), eps=1e-8)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=o.learning_rate, total_steps=STEPS, pct_start=s.pct_start,
+        div_factor=s.div_factor, final_div_factor=s.final_div_factor,
+        base_momentum=s.base_momentum, max_momentum=s.max_momentum,
+    )  # fmt: skip
+    weights = torch.from_numpy(
+        np.asarray(
+            losses_module().resolve_class_weights(
+                config.loss.class_weights, L.SEMANTIC_KITTI.num_classes
+            )
+        )
+    )
+    rec = {"loss": [], "ce": [], "lovasz": [], "lr": [], "step_s": []}
+    for f, b in zip(feats, batches, strict=True):
+        t0 = time.perf_counter()
+        x = torch.from_numpy(np.ascontiguousarray(f.transpose(0, 3, 1, 2)))
+        y = torch.from_numpy(b["label"].astype(np.int64))
+        logits = net(pixel_values=x).logits
+        ce = torch.nn.functional.cross_entropy(logits, y, weight=weights, ignore_index=0)
+        lv = lovasz(torch.softmax(logits, dim=1), y)
+        loss = config.loss.ce_weight * ce + config.loss.lovasz_weight * lv
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(net.parameters(), o.grad_clip)
+        rec["lr"].append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+        rec["step_s"].append(time.perf_counter() - t0)
+        rec["loss"].append(float(loss.detach()))
+        rec["ce"].append([float(ce.detach())])
+        rec["lovasz"].append([float(lv.detach())])
+    return initial, {k: np.asarray(v) for k, v in rec.items()}, net
+
+
+def losses_module():
+    from rangeformer_jax import losses
+
+    return losses
+
+
+def run_ours_features(config, variables, feats, batches):
+    """Our step's pieces for the encoder + semantic head alone (RangeFormer.forward_features:
+    REM bypassed, as HF's SegFormer has none): the same loss function, optimizer and state
+    update as train.train_step, jitted once."""
+    import jax
+    import optax
+
+    from rangeformer_jax import models, train
+    from rangeformer_jax.models.rangeformer import RangeFormer
+
+    model = models.build(config.model)
+    tx = train.make_optimizer(config, STEPS)
+    sched = train.learning_rate_schedule(config, STEPS)
+    losses = losses_module()
+
+    @jax.jit
+    def step(params, stats, opt_state, e, label):
+        def loss_fn(p):
+            out, upd = model.apply(
+                {"params": p, "batch_stats": stats}, e, True,
+                method=RangeFormer.forward_features, mutable=["batch_stats"],
+            )  # fmt: skip
+            total, terms = losses.segmentation_loss(out, label, config.loss)
+            return total, (terms, upd["batch_stats"])
+
+        (loss, (terms, stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), stats, opt_state, loss, terms
+
+    params, stats = variables["params"], variables["batch_stats"]
+    opt_state = tx.init(params)
+    rec = {"loss": [], "ce": [], "lovasz": [], "lr": [], "step_s": []}
+    for i, (f, b) in enumerate(zip(feats, batches, strict=True)):
+        t0 = time.perf_counter()
+        params, stats, opt_state, loss, terms = step(params, stats, opt_state, f, b["label"])
+        rec["loss"].append(float(loss))
+        rec["step_s"].append(time.perf_counter() - t0)
+        rec["ce"].append([float(terms["main/ce"])])
+        rec["lovasz"].append([float(terms["main/lovasz"])])
+        rec["lr"].append(float(sched(i)))
+    out = {k: np.asarray(v) for k, v in rec.items()}
+    return {**out, "params": jax.device_get(params), "batch_stats": jax.device_get(stats)}
+
+
+def segformer_training_parity(batches) -> dict:
+    """HF's SegFormer trained by the recipe in PyTorch, the same from weights changed by
+    PERTURB, and ours from HF's initialisation (convert.convert_segformer), on the REM
+    features of `batches` (our REM at its initialisation, fixed: the input both see)."""
+    import jax
+    import jax.numpy as jnp
+
+    from rangeformer_jax import models
+    from rangeformer_jax.models import convert
+
+    config = segformer_config()
+    model = models.build(config.model)
+    x0 = jnp.asarray(batches[0]["range_image"])
+    target = model.init({"params": jax.random.key(0), "dropout": jax.random.key(1)}, x0)
+    target = jax.device_get(target)
+    rem = jax.jit(lambda v, x: model.apply(v, x, False, method=lambda m, x, t: m.rem(x, t)))
+    feats = [np.asarray(rem(target, b["range_image"])) for b in batches]
+
+    def ours_layout(state_dict):
+        v, rep = convert.convert_segformer(dict(state_dict), target, strict=True)
+        assert not rep.mismatched and not rep.unexpected
+        return v
+
+    initial, records, trained = run_segformer(config, feats, batches)
+    _, records_p, trained_p = run_segformer(config, feats, batches, perturb=PERTURB)
+    ours = run_ours_features(config, ours_layout(initial), feats, batches)
+    final = lambda rec, net: {**rec, **ours_layout(net.state_dict())}
+    theirs = final(records, trained)
+    return {
+        "ours": differences(ours, theirs),
+        "noise": differences(final(records_p, trained_p), theirs),
+        "step_s": {"ours": float(np.median(ours["step_s"][1:])),
+                   "trainer": float(np.median(records["step_s"][1:]))},
+    }  # fmt: skip
+
+
 NETWORKS = {"cenet": ("consine", "Hardswish"), "fidnet": ("decay", "LeakyReLU")}
+# RangeFormer's encoder + semantic head against Hugging Face's SegFormer, by our recipe
+SEGFORMER = "rangeformer"
 
 
 def main(argv=None) -> int:
     import tempfile
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--networks", default=",".join(NETWORKS))
+    p.add_argument("--networks", default=",".join([*NETWORKS, SEGFORMER]))
     p.add_argument("--json", default="", help="also write the results here")
     a = p.parse_args(argv)
     root = common.kitti_root()
@@ -521,13 +712,18 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|---|---|---|")
     rows = {}
     for net in a.networks.split(","):
-        scheduler, act = NETWORKS[net]
-        with tempfile.TemporaryDirectory() as tmp:
-            r = peer_training_parity(net, scheduler, act, batches, pathlib.Path(tmp))
+        if net == SEGFORMER:
+            r, scheduler = segformer_training_parity(batches), "onecycle"
+            label = "rangeformer:test vs HF SegFormer (AdamW)"
+        else:
+            scheduler, act = NETWORKS[net]
+            label = f"{net} ({act})"
+            with tempfile.TemporaryDirectory() as tmp:
+                r = peer_training_parity(net, scheduler, act, batches, pathlib.Path(tmp))
         w, n = worst(r["ours"]), worst(r["noise"])
-        term = max(w[k] for k in ("ce", "lovasz", "boundary"))
+        term = max(w[k] for k in ("ce", "lovasz", "boundary") if k in w)
         print(
-            f"| {net} ({act}) | {scheduler} | {w['loss']:.1e} | {term:.1e} | "
+            f"| {label} | {scheduler} | {w['loss']:.1e} | {term:.1e} | "
             f"{w['params']:.1e} | {w['batch_stats']:.1e} | {n['loss']:.1e}, "
             f"{n['params']:.1e} | {1e3 * r['step_s']['ours']:.0f} | "
             f"{1e3 * r['step_s']['trainer']:.0f} |",

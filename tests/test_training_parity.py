@@ -55,6 +55,22 @@ def test_the_trainer_step_for_step(parity, network, batches, tmp_path):
     assert np.isfinite(r["step_s"]["ours"]) and r["step_s"]["trainer"] > 0
 
 
+@pytest.mark.slow  # HF's SegFormer twice and ours, 10 steps of the test variant
+def test_segformer_trained_by_our_recipe_step_for_step(parity, batches):
+    """RangeFormer's encoder + semantic head (test variant) against Hugging Face's
+    SegformerForSemanticSegmentation of the same configuration (dropout and drop path 0),
+    torch.optim.AdamW + OneCycleLR + clip_grad_norm_ with weighted CE + 1.5 x Berman's
+    Lovász, against our jitted step with configs/kitti.py's recipe, 10 steps from HF's
+    initialisation: the same bounds as the CENet trainer's (parameters the trained function
+    does not see excluded: training_parity.FUNCTION_BLIND)."""
+    pytest.importorskip("transformers", reason="the parity extra (transformers) is not installed")
+    r = parity.segformer_training_parity(batches)
+    print("segformer ours", parity.worst(r["ours"]), "torch", parity.worst(r["noise"]))
+    parity.assert_within(r["ours"], r["noise"])
+    assert r["ours"]["loss"].max() <= 1e-5, r["ours"]["loss"]  # stable: no spread to lean on
+    assert {"ce", "lovasz"} <= set(r["ours"]) and len(r["ours"]["params"]) > 20
+
+
 def test_the_trainer_is_served_its_own_files(parity):
     """The trainer's imports come from the reference files while it runs, and leave no
     trace in sys.modules after."""
