@@ -34,10 +34,17 @@ def test_quick_run_writes_every_section(tmp_path, capsys):
     assert md.strip() in capsys.readouterr().out
 
 
-def test_budget_skips_the_remaining_sections(tmp_path):
-    device_check.main(
-        ["--quick", "--out", str(tmp_path), "--only", "grad,train", "--budget-s", "0"]
-    )
+def test_budget_skips_the_remaining_sections(tmp_path, monkeypatch):
+    """The budget logic alone (sections that return at once: what each real one computes is
+    the smoke run's business)."""
+    ran = []
+    fake = {name: (lambda a, name=name: ran.append(name) or {"ran": name}) for name in "abc"}
+    monkeypatch.setattr(device_check, "SECTIONS", fake)
+    rc = device_check.main(["--quick", "--out", str(tmp_path), "--budget-s", "0"])
     res = json.loads((tmp_path / "device_check.json").read_text())
-    assert res["sections"]["grad"]["result"]["leaves"] > 0  # the first always runs
-    assert "budget" in res["sections"]["train"]["skipped"]
+    assert rc == 0 and ran == ["a"]  # the first always runs
+    assert res["sections"]["a"]["result"] == {"ran": "a"}
+    assert all("budget" in res["sections"][n]["skipped"] for n in "bc")
+    ran.clear()
+    device_check.main(["--quick", "--out", str(tmp_path), "--only", "b,c", "--budget-s", "1e9"])
+    assert ran == ["b", "c"]
