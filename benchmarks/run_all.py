@@ -222,7 +222,7 @@ BENCHES = (
         "every head's loss, SGD and "
         "schedule from senet-512.yml, float32 on the CPU) against our jitted train step "
         "(configs/kitti_cenet.py / kitti_fidnet.py) for 10 steps from the trainer's random "
-        "initialisation, on 32x64 crops of the shared real scans, batch 2: the worst "
+        "initialisation, on 32x32 crops of the shared real scans, batch 2: the worst "
         "relative difference of a step's loss, of a head's term, of a parameter tensor and "
         "of a BatchNorm statistic after the last step, beside the same trainer's own spread "
         "when its start changes by 1e-6 (its trajectory is chaotic at senet-512.yml's rates, "

@@ -13,7 +13,7 @@ inactive there). CENet trains with its cosine warm restarts, FIDNet with its ``d
 alternative (warmupLR). Our jitted train step (``train.make_train_step``, what
 ``launch.py`` runs, configured by configs/kitti_cenet.py / kitti_fidnet.py) starts from
 the trainer's random initialisation (``convert.convert_peer``) and trains on the same
-batches: 32 x 64 crops of the range images, batch 2, the loader's fixed order, no
+batches: 32 x 32 crops of the range images, batch 2, the loader's fixed order, no
 augmentation.
 
 What is compared: every step's loss and its terms per head, the learning rate, and after
@@ -305,7 +305,7 @@ def trainer_evaluator(trainer):
 
 def real_batches(kitti_root, steps: int = STEPS, batch: int = BATCH) -> list[dict]:
     """`steps` training batches of the three shared scans, in the loader's fixed order
-    without augmentation: 64 x 64 STR views of the 64 x 2048 projection, rows 16-47."""
+    without augmentation: 64 x 32 STR views of the 64 x 2048 projection, rows 16-47."""
     from configs import kitti
     from rangeformer_jax.data import pipeline
     from rangeformer_jax.models import fidnet
@@ -313,7 +313,7 @@ def real_batches(kitti_root, steps: int = STEPS, batch: int = BATCH) -> list[dic
     c = kitti.get_config("test")
     d = c.data
     d.root, d.train_split, d.train_frames = str(kitti_root), ("00",), (0, 3)
-    d.height, d.width, d.str_views, d.augment = 64, 2048, 32, False
+    d.height, d.width, d.str_views, d.augment = 64, 2048, 64, False
     ds, _, _ = pipeline.make_train_dataset(d, batch, seed=0, process=(0, 1))
     out = []
     for i in range(steps):
@@ -704,7 +704,7 @@ def main(argv=None) -> int:
     if not root.is_dir() or not PEERS.is_dir():
         raise SystemExit(f"needs {common.shown(root)} and {common.shown(PEERS)}")
     batches = real_batches(root)
-    print(f"{STEPS} steps, batch {BATCH}, 32x64 crops of the shared scans, float32, CPU")
+    print(f"{STEPS} steps, batch {BATCH}, 32x32 crops of the shared scans, float32, CPU")
     print(
         "| network | schedule | worst loss | worst term | worst param | worst BN stat "
         "| trainer itself (loss, param) | ours ms/step | trainer ms/step |"
