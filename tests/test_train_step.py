@@ -4,9 +4,9 @@ validation. (That the step compiles once over batches is checked by test_train_l
 dispatch test, on the shared run's program.)"""
 
 import functools
+import itertools
 import pathlib
 
-import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,54 +41,6 @@ def fake_batch(b=8, h=16, w=64, seed=0):
     return {"range_image": img, "label": label}
 
 
-@pytest.fixture(scope="module")
-def setup():
-    config = small_config()
-    model = models.build(config.model)
-    tx = train.make_optimizer(config, 10)
-    return config, model, tx
-
-
-def _run_mesh(config, model, tx, n_devices, batch, steps=1):
-    config = config.copy_and_resolve_references()
-    config.mesh.data = n_devices
-    mesh = train.make_mesh(config)
-    state, shardings = train.create_train_state(config, model, tx, mesh)
-    step = train.make_train_step(config, model, tx, mesh, shardings)
-    for _ in range(steps):
-        state, m = step(state, train.shard_batch(batch, mesh))
-    return jax.device_get(state), jax.device_get(m)
-
-
-@pytest.mark.slow  # two compiles of the train step
-def test_one_device_equals_pmap(setup):
-    """(1 device against the sharded jit on 8: the recipes' trajectory test below.)"""
-    config, model, tx = setup
-    batch = fake_batch()
-    s1, m1 = _run_mesh(config, model, tx, 1, batch)
-
-    # pmap: the model reduces BatchNorm statistics over the axis, the step all-gathers
-    # outputs and averages gradients.
-    pmodel = models.build(config.model, axis_name="batch")
-    mesh1 = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("data",))
-    state0, _ = train.create_train_state(config, model, tx, mesh1)
-    state0 = jax.device_get(state0)
-    n = jax.device_count()
-    replicated = jax.tree.map(lambda x: np.broadcast_to(x, (n,) + np.shape(x)), state0)
-    per_device = {k: v.reshape((n, -1) + v.shape[1:]) for k, v in batch.items()}
-    step = functools.partial(
-        train.train_step, model=pmodel, tx=tx, loss_config=config.loss, axis_name="batch"
-    )
-    sp, mp = jax.pmap(step, axis_name="batch")(replicated, per_device)
-    sp0 = jax.tree.map(lambda x: x[0], jax.device_get(sp))
-    chex.assert_trees_all_close(s1.params, sp0.params, atol=1e-5, rtol=1e-5)
-    chex.assert_trees_all_close(s1.batch_stats, sp0.batch_stats, atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(m1["loss"], np.asarray(mp["loss"])[0], rtol=1e-5)
-    # the step changed the parameters (a step that did nothing would also be "equal")
-    delta = jax.tree.map(lambda a, b: np.abs(a - b).max(), s1.params, state0.params)
-    assert max(jax.tree.leaves(delta)) > 1e-4
-
-
 def recipe_config(network: str):
     """The test variant of a network with its own recipe: RangeFormer's (configs/kitti.py:
     AdamW, OneCycle with beta1 cycled, clipping, CE + Lovász + boundary + dice on every
@@ -109,7 +61,8 @@ def recipe_config(network: str):
 @pytest.mark.parametrize("network", ["rangeformer", "cenet"])
 def test_eight_devices_follow_the_one_device_trajectory(network):
     """3 steps of a recipe's step sharded over 8 devices (BatchNorm statistics of the global
-    batch, as the sharded jit computes them) against 1 device: every step's loss within
+    batch, as the sharded jit computes them; RangeFormer also under pmap, where BatchNorm
+    reduces over the mapped axis) against 1 device: every step's loss within
     1e-4, every parameter and BatchNorm statistic within 1e-3 of the tensor's scale.
     (3 steps of 8 x 32 images: a sharded step on 8 fake CPU devices runs about 50x slower
     than on one, and what is compared does not depend on the length or the size.)"""
@@ -133,11 +86,33 @@ def test_eight_devices_follow_the_one_device_trajectory(network):
             losses.append(float(m["loss"]))
         return np.asarray(losses), jax.device_get(state), start
 
+    def run_pmap():
+        # pmap: the model reduces BatchNorm statistics over the axis, the step all-gathers
+        # outputs and targets (the global-batch loss) and averages gradients.
+        pmodel = models.build(c.model, axis_name="batch")
+        mesh1 = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("data",))
+        state = jax.device_get(train.create_train_state(c, model, tx, mesh1)[0])
+        n = jax.device_count()
+        state = jax.tree.map(lambda x: np.broadcast_to(x, (n,) + np.shape(x)), state)
+        step = jax.pmap(
+            functools.partial(
+                train.train_step, model=pmodel, tx=tx, loss_config=c.loss, axis_name="batch"
+            ),
+            axis_name="batch",
+        )
+        losses = []
+        for b in batches:
+            state, m = step(state, {k: v.reshape((n, -1) + v.shape[1:]) for k, v in b.items()})
+            losses.append(float(np.asarray(m["loss"])[0]))
+        return np.asarray(losses), jax.tree.map(lambda x: x[0], jax.device_get(state)), None
+
     l1, s1, start = run(1)
-    l8, s8, _ = run(8)
-    np.testing.assert_allclose(l8, l1, rtol=1e-4)
+    runs = {"sharded jit on 8": run(8)}
+    if network == "rangeformer":
+        runs["pmap on 8"] = run_pmap()
     rel = lambda a, b: float(np.abs(a - b).max() / max(np.abs(b).max(), 1e-12))
-    for name in ("params", "batch_stats"):
+    for (how, (l8, s8, _)), name in itertools.product(runs.items(), ("params", "batch_stats")):
+        np.testing.assert_allclose(l8, l1, rtol=1e-4, err_msg=how)
         diffs = jax.tree_util.tree_leaves_with_path(
             jax.tree.map(rel, getattr(s8, name), getattr(s1, name))
         )
@@ -146,7 +121,7 @@ def test_eight_devices_follow_the_one_device_trajectory(network):
         # into lr-sized steps of either sign. No two summation orders agree on it, and
         # it does not change the function (the losses above).
         worst = max(v for k, v in diffs if "['key']['bias']" not in jax.tree_util.keystr(k))
-        assert worst <= 1e-3, (name, worst)
+        assert worst <= 1e-3, (how, name, worst)
     moved = max(jax.tree.leaves(jax.tree.map(rel, s1.params, start)))
     assert moved > 1e-3  # the trajectory went somewhere: equality is not "nothing happened"
     assert l1[-1] != l1[0]
