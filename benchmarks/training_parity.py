@@ -347,14 +347,15 @@ def peer_config(network: str, scheduler: str):
     return c
 
 
-def run_ours(config, variables, batches, mesh_devices: int = 1):
+def run_ours(config, variables, batches, mesh_devices: int = 1, model=None):
     """Our jitted train step (the one `launch.py` runs) from `variables` over `batches`:
-    (per-step metrics, learning rates, final state)."""
+    (per-step metrics, learning rates, final state, seconds per step). `model`: the
+    config's network unless given."""
     import jax
 
     from rangeformer_jax import models, train
 
-    model = models.build(config.model)
+    model = model or models.build(config.model)
     tx = train.make_optimizer(config, STEPS, STEPS_PER_EPOCH)
     mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:mesh_devices]), (train.DATA_AXIS,))
     state = train.TrainState(
@@ -362,7 +363,7 @@ def run_ours(config, variables, batches, mesh_devices: int = 1):
         params=variables["params"],
         batch_stats=variables["batch_stats"],
         opt_state=tx.init(variables["params"]),
-        rng=jax.random.key_data(jax.random.PRNGKey(0)),
+        rng=jax.random.PRNGKey(0),
     )
     shardings = jax.tree.map(
         lambda _: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()), state
@@ -393,14 +394,16 @@ def _rel_steps(got, want) -> np.ndarray:
 
 
 def our_records(metrics, lrs, final, seconds) -> dict:
-    """Our run in the trainer's record layout (terms [steps, heads] in its head order)."""
+    """Our run in the trainer's record layout (terms [steps, heads] in its head order;
+    the heads and terms the run's metrics hold)."""
     from rangeformer_jax import losses
 
-    heads = losses.head_names(4)
+    heads = [h for h in losses.head_names(5) if f"{h}/total" in metrics[0]]
+    terms = [t for t in ("ce", "lovasz", "boundary") if f"main/{t}" in metrics[0]]
     pick = lambda term: np.asarray([[m[f"{h}/{term}"] for h in heads] for m in metrics])
     return {
         "loss": np.asarray([m["loss"] for m in metrics]),
-        **{t: pick(t) for t in ("ce", "lovasz", "boundary")},
+        **{t: pick(t) for t in terms},
         "lr": lrs,
         "params": final.params,
         "batch_stats": final.batch_stats,
@@ -473,13 +476,19 @@ def peer_training_parity(network, scheduler, act, batches, workdir) -> dict:
     variables, report = convert.convert_peer(initial, shapes, strict=True)
     assert not report.mismatched and not report.missing
     ours = our_records(*run_ours(config, variables, batches))
-    theirs = trainer_final(records, trained, shapes)
+    final = lambda rec, net: trainer_final(rec, net, shapes)
+    return compared(ours, final(records, trained), final(records_p, trained_p))
+
+
+def compared(ours: dict, theirs: dict, theirs_perturbed: dict) -> dict:
+    """{"ours": ours against theirs, "noise": theirs from a perturbed start against theirs,
+    "step_s": each side's median time per step}."""
     return {
         "ours": differences(ours, theirs),
-        "noise": differences(trainer_final(records_p, trained_p, shapes), theirs),
+        "noise": differences(theirs_perturbed, theirs),
         # the first step of each includes compiling (ours) or allocator warm-up (torch)
         "step_s": {"ours": float(np.median(ours["step_s"][1:])),
-                   "trainer": float(np.median(records["step_s"][1:]))},
+                   "trainer": float(np.median(theirs["step_s"][1:]))},
     }  # fmt: skip
 
 
@@ -573,13 +582,10 @@ def run_segformer(config, feats, batches, seed=0, perturb=0.0):
         div_factor=s.div_factor, final_div_factor=s.final_div_factor,
         base_momentum=s.base_momentum, max_momentum=s.max_momentum,
     )  # fmt: skip
-    weights = torch.from_numpy(
-        np.asarray(
-            losses_module().resolve_class_weights(
-                config.loss.class_weights, L.SEMANTIC_KITTI.num_classes
-            )
-        )
-    )
+    from rangeformer_jax import losses
+
+    num_classes = L.SEMANTIC_KITTI.num_classes
+    weights = torch.from_numpy(losses.resolve_class_weights(config.loss.class_weights, num_classes))
     rec = {"loss": [], "ce": [], "lovasz": [], "lr": [], "step_s": []}
     for f, b in zip(feats, batches, strict=True):
         t0 = time.perf_counter()
@@ -602,54 +608,19 @@ def run_segformer(config, feats, batches, seed=0, perturb=0.0):
     return initial, {k: np.asarray(v) for k, v in rec.items()}, net
 
 
-def losses_module():
-    from rangeformer_jax import losses
+class FeaturesOnly:
+    """Our RangeFormer as the train step applies it, but through
+    ``RangeFormer.forward_features``: the encoder + semantic head on already embedded
+    input (REM bypassed, as HF's SegFormer has none), so the comparison runs
+    ``train.train_step`` itself."""
 
-    return losses
+    def __init__(self, model):
+        self.model = model
 
+    def apply(self, variables, x, **kwargs):
+        from rangeformer_jax.models.rangeformer import RangeFormer
 
-def run_ours_features(config, variables, feats, batches):
-    """Our step's pieces for the encoder + semantic head alone (RangeFormer.forward_features:
-    REM bypassed, as HF's SegFormer has none): the same loss function, optimizer and state
-    update as train.train_step, jitted once."""
-    import jax
-    import optax
-
-    from rangeformer_jax import models, train
-    from rangeformer_jax.models.rangeformer import RangeFormer
-
-    model = models.build(config.model)
-    tx = train.make_optimizer(config, STEPS)
-    sched = train.learning_rate_schedule(config, STEPS)
-    losses = losses_module()
-
-    @jax.jit
-    def step(params, stats, opt_state, e, label):
-        def loss_fn(p):
-            out, upd = model.apply(
-                {"params": p, "batch_stats": stats}, e, True,
-                method=RangeFormer.forward_features, mutable=["batch_stats"],
-            )  # fmt: skip
-            total, terms = losses.segmentation_loss(out, label, config.loss)
-            return total, (terms, upd["batch_stats"])
-
-        (loss, (terms, stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(params)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), stats, opt_state, loss, terms
-
-    params, stats = variables["params"], variables["batch_stats"]
-    opt_state = tx.init(params)
-    rec = {"loss": [], "ce": [], "lovasz": [], "lr": [], "step_s": []}
-    for i, (f, b) in enumerate(zip(feats, batches, strict=True)):
-        t0 = time.perf_counter()
-        params, stats, opt_state, loss, terms = step(params, stats, opt_state, f, b["label"])
-        rec["loss"].append(float(loss))
-        rec["step_s"].append(time.perf_counter() - t0)
-        rec["ce"].append([float(terms["main/ce"])])
-        rec["lovasz"].append([float(terms["main/lovasz"])])
-        rec["lr"].append(float(sched(i)))
-    out = {k: np.asarray(v) for k, v in rec.items()}
-    return {**out, "params": jax.device_get(params), "batch_stats": jax.device_get(stats)}
+        return self.model.apply(variables, x, method=RangeFormer.forward_features, **kwargs)
 
 
 def segformer_training_parity(batches) -> dict:
@@ -677,15 +648,12 @@ def segformer_training_parity(batches) -> dict:
 
     initial, records, trained = run_segformer(config, feats, batches)
     _, records_p, trained_p = run_segformer(config, feats, batches, perturb=PERTURB)
-    ours = run_ours_features(config, ours_layout(initial), feats, batches)
+    embedded = [
+        {"range_image": f, "label": b["label"]} for f, b in zip(feats, batches, strict=True)
+    ]
+    ours = our_records(*run_ours(config, ours_layout(initial), embedded, model=FeaturesOnly(model)))
     final = lambda rec, net: {**rec, **ours_layout(net.state_dict())}
-    theirs = final(records, trained)
-    return {
-        "ours": differences(ours, theirs),
-        "noise": differences(final(records_p, trained_p), theirs),
-        "step_s": {"ours": float(np.median(ours["step_s"][1:])),
-                   "trainer": float(np.median(records["step_s"][1:]))},
-    }  # fmt: skip
+    return compared(ours, final(records, trained), final(records_p, trained_p))
 
 
 NETWORKS = {"cenet": ("consine", "Hardswish"), "fidnet": ("decay", "LeakyReLU")}
