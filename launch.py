@@ -9,10 +9,13 @@ r"""Entry point: train, evaluate or predict with a config.
         --config.data.root=/data/semantickitti --split=test --output_dir=/tmp/submission
     python launch.py --config=configs/kitti.py --workdir=/tmp/kitti --mode=predict \
         --input='/data/my_scans/*.bin' --output_dir=/tmp/labels
+    python launch.py --config=configs/released.py:cenet --workdir=/tmp/cenet --mode=import \
+        --input=/models/SENet_valid_best
 
 eval / predict take the model from WORKDIR/config.json and the data, eval and inference
 groups from --config (a data root that does not exist falls back to the training run's);
---split defaults to the validation split. Both print the settings they used.
+--split defaults to the validation split. Both print the settings they used. import makes
+a workdir of a FIDNet / CENet checkpoint (rangeformer_jax/released.py).
 
 Expected errors (a bad config value or key, a missing dataset or workdir) print one line
 on stderr and exit with status 2; --verbose (or RANGEFORMER_VERBOSE=1) shows the
@@ -33,11 +36,14 @@ config_flags.DEFINE_config_file(
     "config", None, "Config file (configs/*.py[:arguments]).", lock_config=True
 )
 flags.DEFINE_string("workdir", None, "Directory for checkpoints, metrics and logs.")
-flags.DEFINE_enum("mode", "train", ["train", "eval", "predict"], "What to do.")
+flags.DEFINE_enum("mode", "train", ["train", "eval", "predict", "import"], "What to do.")
 flags.DEFINE_string("output_dir", None, "predict: where the submission files go.")
 flags.DEFINE_string("split", None, "eval/predict: split to run on (default: the val split).")
 flags.DEFINE_string(
-    "input", None, "predict: point files to label (a file, folder or glob) instead of a split."
+    "input",
+    None,
+    "predict: point files to label (a file, folder or glob) instead of a split; import: the "
+    "FIDNet / CENet checkpoint.",
 )
 flags.DEFINE_bool("visualize", False, "eval/predict: also write PNG pictures.")
 flags.DEFINE_bool("verbose", False, "Show the traceback of expected errors too.")
@@ -102,10 +108,11 @@ def main(argv):
     logging.getLogger("rangeformer_jax").setLevel(logging.INFO)
     from rangeformer_jax.config import ConfigError
     from rangeformer_jax.data.semantic_kitti import DataError
+    from rangeformer_jax.pretrained import WeightsError
 
     try:
         return run(FLAGS)
-    except (ConfigError, DataError, FileNotFoundError) as e:
+    except (ConfigError, DataError, WeightsError, FileNotFoundError) as e:
         if _verbose():
             raise
         _fail(str(e))
@@ -117,6 +124,14 @@ def run(f) -> int:
         from rangeformer_jax import train
 
         train.train_and_evaluate(f.config, f.workdir)
+        return 0
+    if f.mode == "import":
+        if not f.input:
+            raise app.UsageError("--mode=import needs --input=CHECKPOINT")
+        from rangeformer_jax import released
+
+        info = released.import_checkpoint(f.config, f.input, f.workdir)
+        print(f"{f.workdir}: {info['network']} from {info['source']} (epoch {info['epoch']})")
         return 0
     if f.mode == "eval":
         from rangeformer_jax import evaluation

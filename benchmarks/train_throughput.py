@@ -16,11 +16,17 @@ against the same compiled step called back to back on one batch already on the d
 both over the same number of steps in one process, alternated `--rounds` times; at demo
 (configs/demo.py) and SemanticKITTI sample (configs/kitti.py:test, the shared scans)
 scale. Target: the loop within 3% of the step alone.
+
+Floor: where the data pipeline shares the CPU with XLA's compute (a CPU-only host), the
+loop cannot beat the step alone by less than the pipeline's own CPU time per batch spread
+over every core: 1 + loader / (cores x step alone). The table prints that bound, the
+loader's time measured on the same run with the step idle.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import tempfile
 import time
@@ -119,6 +125,7 @@ def loop_overhead(config, loop_steps: int, rounds: int, workdir: pathlib.Path) -
         batch = train.shard_batch(next(run.loader), run.mesh)
         run.state, m = run.step_fn(run.state, batch)  # compiles; step 1
         jax.block_until_ready(m)
+        loader_s = loader_seconds(run.loader)
         alone, loop = [], []
         for _ in range(rounds):
             t0 = time.perf_counter()
@@ -137,7 +144,19 @@ def loop_overhead(config, loop_steps: int, rounds: int, workdir: pathlib.Path) -
     finally:
         run.close()
     ratios = [b / a for a, b in zip(alone, loop, strict=True)]
-    return {"alone_s": alone, "loop_s": loop, "ratio": float(np.median(ratios))}
+    floor = 1 + loader_s / ((os.cpu_count() or 1) * float(np.median(alone)))
+    out = {"alone_s": alone, "loop_s": loop, "ratio": float(np.median(ratios))}
+    return {**out, "loader_s": loader_s, "floor": floor}
+
+
+def loader_seconds(loader, batches: int = 20) -> float:
+    """Seconds per batch of the data pipeline alone (nothing else running): the CPU time
+    it takes from the step when both share the host's cores."""
+    next(loader)  # a batch the prefetch buffer may hold already
+    t0 = time.perf_counter()
+    for _ in range(batches):
+        next(loader)
+    return (time.perf_counter() - t0) / batches
 
 
 def main(argv=None):
@@ -179,18 +198,26 @@ def loop_table(loop_steps: int, rounds: int) -> list[dict]:
         f"training loop against its compiled step alone, {jax.default_backend()}, "
         f"{loop_steps} steps per round, {rounds} rounds alternated (per-step seconds)"
     )
-    print("| scale | step alone s | loop s | loop / step alone |")
-    print("|---|---|---|---|")
+    print("| scale | step alone s | loop s | loop / step alone | loader s/batch | floor |")
+    print("|---|---|---|---|---|---|")
     out = []
     for name, config in loop_configs(loop_steps):
         with tempfile.TemporaryDirectory() as tmp:
             r = loop_overhead(config, loop_steps, rounds, pathlib.Path(tmp))
         fmt = lambda xs: " / ".join(f"{x:.3f}" for x in xs)
-        print(f"| {name} | {fmt(r['alone_s'])} | {fmt(r['loop_s'])} | {r['ratio']:.3f} |")
+        print(
+            f"| {name} | {fmt(r['alone_s'])} | {fmt(r['loop_s'])} | {r['ratio']:.3f} "
+            f"| {r['loader_s']:.3f} | {r['floor']:.3f} |"
+        )
         out.append({"scale": name, **r})
     worst = max(r["ratio"] for r in out)
     verdict = "met" if worst <= LOOP_TARGET_RATIO else "NOT met"
     print(f"target: the loop within 3% of the step alone: {verdict} (worst {worst - 1:+.1%})")
+    floor = max(r["floor"] for r in out)
+    print(
+        f"floor on this host (loader CPU shared with the step's {os.cpu_count()} cores): "
+        f"worst {floor - 1:+.1%}" + (" (above the target)" if floor > LOOP_TARGET_RATIO else "")
+    )
     return out
 
 

@@ -11,7 +11,8 @@ mIoU): W=1920 in Z=5 views of 64x384, RangeAug and RangePost applied, CENet's ow
         --mode=predict --output_dir=/tmp/cenet_sub
 
 Arguments as configs/kitti.py's (`:base`, `:tiny`, `:test` presets; variant=..., sample=True:
-the three shared sample scans at CPU scale, full sample width, no STR).
+the three shared sample scans at CPU scale, full sample width, no STR; pretrained=PATH: start
+from a CENet / FIDNet trainer checkpoint or a workdir, `model.init_from`).
 
 The recipe is CENet's (its senet-512.yml and trainer): SGD, momentum 0.9, weight decay 1e-4
 on every parameter (BatchNorm scales and biases included: `optim.decay_on = "all"`), batch
@@ -36,8 +37,9 @@ def get_config(arg: str | None = None):
 
 def peer_config(arg, network: str, activation: str, postprocess: str):
     """configs/kitti.py's run with a peer network (fidnet / cenet) and CENet's recipe."""
-    a = default.parse_arg(arg, kitti.PRESETS, variant="base", sample=False)
+    a = default.parse_arg(arg, kitti.PRESETS, variant="base", sample=False, pretrained="")
     c = kitti.get_config(f"variant={a.variant},sample=False")
+    c.model.init_from = a.pretrained  # a CENet / FIDNet trainer checkpoint, or a workdir
     c.model.name = network
     c.model.activation = activation
     c.data.width, c.data.str_views = 1920, 5  # Table 1's STR rows: W_train = 384

@@ -84,6 +84,10 @@ def data_config() -> ml_collections.ConfigDict:
     # Base seed of the shuffle and of every record's generator when a loader is built
     # without one (training passes train.seed), and of generated synthetic scenes.
     c.seed = 0
+    # The input statistics, (v - mean) / std per channel: "dataset" (the registry's, of
+    # data.dataset) or "cenet" (senet-512.yml's, which CENet's released models expect). Part
+    # of what a model was trained on: eval and predict take it from the workdir.
+    c.normalization = "dataset"
     c.num_workers = 0  # grain worker processes (0 = in the main process)
     c.read_threads = 1  # threads per process reading and transforming records
     c.prefetch = 2  # batches buffered per process / worker
@@ -110,6 +114,11 @@ def model_config() -> ml_collections.ConfigDict:
     # ... and the peers' 5 input channels (range, x, y, z, remission, selected from ours)
     # instead of our 6, so that their checkpoints apply (models/fidnet.py: normalisation).
     c.peer_input = False
+    # Weights a new run starts from (rangeformer_jax/pretrained.py): a Hugging Face SegFormer
+    # / MiT checkpoint (directory, .safetensors, .bin, .pth) for rangeformer, a CENet /
+    # FIDNet trainer checkpoint for those, or another workdir (its params and BatchNorm
+    # statistics). Empty: random initialisation. A resumed run ignores it.
+    c.init_from = ""
     return c
 
 
@@ -204,6 +213,10 @@ def inference_config() -> ml_collections.ConfigDict:
     c.knn_window = 5
     c.knn_sigma = 1.0
     c.knn_cutoff = 1.0
+    # ours | peer: RangeNet++'s / CENet's KNN.py and user.py as written (every point voted,
+    # zero padding past the edges, class 1 when nothing votes, the pixel argmax over every
+    # class, ignore included); postprocess.py's docstring lists the differences.
+    c.knn_rule = "ours"
     c.nla_window = 5  # FIDNet NLA search window
     c.tta_votes = 1  # test-time augmentation votes (1 = off)
     # The TTA transforms: rotation about z, flips, jitter N(0, std) clipped (metres).
@@ -353,6 +366,7 @@ _TYPES = [
     ("model.variant", str),
     ("model.num_classes", int),
     ("model.dtype", str),
+    ("model.init_from", str),
 ]
 
 
@@ -373,6 +387,7 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
     _check_shapes(config.data, models.STRIDE)
     try:
         datasets.get(config.data.dataset)
+        datasets.normalization(config.data)
         models.check_model_config(config.model)
     except ValueError as e:
         raise ConfigError(str(e)) from None

@@ -57,8 +57,7 @@ def preprocessing_metadata(data) -> dict[str, Any]:
 
     if not isinstance(data, ml_collections.ConfigDict):
         data = ml_collections.ConfigDict(dict(data))
-    dataset = datasets.get(data.dataset)
-    mean, std = dataset.mean, dataset.std
+    mean, std = datasets.normalization(data)
     return {
         "dataset": str(data.dataset),
         "height": int(data.height),

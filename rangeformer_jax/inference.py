@@ -79,6 +79,7 @@ class Options:
     knn_window: int
     knn_sigma: float
     knn_cutoff: float
+    knn_rule: str
     nla_window: int
     tta_votes: int
     tta_seed: int
@@ -120,6 +121,8 @@ def resolve_options(config, overrides: Mapping[str, Any] | None = None) -> Optio
 def _check_options(o: Options, width: int) -> None:
     if o.postprocess not in POSTPROCESS:
         raise ValueError(f"postprocess={o.postprocess!r}: choose one of {POSTPROCESS}")
+    if o.knn_rule not in pp.KNN_RULES:
+        raise ValueError(f"knn_rule={o.knn_rule!r}: choose one of {pp.KNN_RULES}")
     if o.dtype is not None:
         model_options.resolve_policy(o.dtype)
     for name in ("num_sub", "str_views", "tta_votes", "votes_per_batch", "point_bucket"):
@@ -321,7 +324,7 @@ class Predictor:
         return pp.views_to_points(
             pred_views, record, opts.postprocess, self.num_classes,
             knn_k=opts.knn_k, knn_window=opts.knn_window, knn_sigma=opts.knn_sigma,
-            knn_cutoff=opts.knn_cutoff, nla_window=opts.nla_window,
+            knn_cutoff=opts.knn_cutoff, knn_rule=opts.knn_rule, nla_window=opts.nla_window,
         )  # fmt: skip
 
     def _vote(self, logits, preds, records, opts: Options, n: int) -> np.ndarray:
@@ -375,7 +378,8 @@ class Predictor:
         outputs = self.forward(images, v * min(opts.votes_per_batch, len(records)), opts.dtype)
         t2 = time.perf_counter()
         logits = np.asarray(outputs["logits"], np.float32).copy()
-        logits[..., IGNORE_ID] = -np.inf  # never predict the ignore class
+        if opts.knn_rule != "peer":  # the peers' user.py takes the argmax over every class
+            logits[..., IGNORE_ID] = -np.inf  # never predict the ignore class
         preds = np.argmax(logits, axis=-1).astype(np.int32)
         proba = None
         if len(records) == 1 and not want_proba:
@@ -441,11 +445,18 @@ def resolve_config(config, workdir) -> ml_collections.ConfigDict:
     d = merged["data"]
     _resolve_root(d, trained.data)
     cli_model = config.model.to_dict() if "model" in config else None
-    if cli_model is not None and json.loads(json.dumps(cli_model)) != trained.model.to_dict():
+    # Where a run's weights came from (model.init_from) does not change the model.
+    shape_of = lambda m: {k: v for k, v in json.loads(json.dumps(m)).items() if k != "init_from"}
+    if cli_model is not None and shape_of(cli_model) != shape_of(trained.model.to_dict()):
         log.warning(
             "the model config given differs from %s/config.json; using the workdir's model "
             "(the checkpoint's): %s", workdir, trained.model.to_dict(),
         )  # fmt: skip
+    # The input statistics belong to the model: what it was trained on.
+    norm = trained.data.get("normalization", "dataset")
+    if d.get("normalization", "dataset") != norm:
+        log.warning("data.normalization=%r: using the training run's %r", d["normalization"], norm)
+    d["normalization"] = norm
     for key in ("dataset", "height", "width", "fov_up", "fov_down"):
         if key in trained.data and d.get(key) != trained.data[key]:
             log.warning("data.%s=%r differs from the training run's %r", key, d.get(key),

@@ -26,6 +26,11 @@ and ignore-class (0) labels. Differences from the peers' implementation:
     not torch.topk's unspecified order; ties in the vote go to the point's own pixel
     prediction when it is among the tied classes, else to the lowest class id.
 
+With `rule="peer"` the vote is RangeNet++'s / CENet's `KNN.py` as written: every point is
+voted, the window reaches past the image's edges into zero padding (range 0, label 0:
+finite distances that can take a neighbour's place), no vote left gives class 1, and ties
+go to the lowest class id (the k nearest: to the first in the window's row-major order).
+
 NLA (FIDNet): a point that won its pixel takes the pixel's label; any other point takes
 the label of the occupied window pixel whose depth is nearest its own range (ties: the
 offset nearest the centre).
@@ -62,6 +67,9 @@ _MAX_WINDOW = 15  # window index fits in the low 8 bits of the kNN sort key
 
 
 # --------------------------------------------------------------------------- helpers
+
+
+KNN_RULES = ("ours", "peer")
 
 
 def _window(window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -158,6 +166,7 @@ def knn(
     keep_winners: bool = True,
     is_winner: np.ndarray | None = None,
     fill: int = IGNORE_ID,
+    rule: str = "ours",
 ) -> np.ndarray:
     """RangeNet++ kNN refinement of per-point labels (module docstring for the rules).
 
@@ -177,9 +186,13 @@ def knn(
       is_winner: optional (N,) bool winners (`RangeProjection.is_winner`); without it a
         point whose range equals its pixel's depth (relative 1e-5) is the winner.
       fill: label of the points not in the image.
+      rule: "ours" (the rules above) or "peer" (KNN.py's: `keep_winners` and `is_winner`
+        are then unused, every point is voted).
     Returns:
       (N,) int32 refined labels.
     """
+    if rule not in KNN_RULES:
+        raise ValueError(f"knn: rule={rule!r}: choose from {KNN_RULES}")
     depth, pred, pd, pv, pu, ok = _check_inputs(
         "knn", range_image_depth, pred_image, point_depth, point_v, point_u, num_classes
     )
@@ -198,6 +211,9 @@ def knn(
     if sel.size == 0:
         return out
     pv, pu, pd = np.take(pv, sel), np.take(pu, sel), np.take(pd, sel)
+    if rule == "peer":
+        out[sel] = _knn_vote_peer(depth, pred, pd, pv, pu, k, window, sigma, cutoff, num_classes)
+        return out
     own = pred[pv, pu].astype(np.int32)
     out[sel] = own
     if keep_winners:
@@ -212,6 +228,40 @@ def knn(
             return out
     out[sel] = _knn_vote(depth, pred, pd, pv, pu, own, weights, k, window, cutoff, num_classes)
     return out
+
+
+def _knn_vote_peer(depth, pred, pd, pv, pu, k, window, sigma, cutoff, num_classes):
+    """KNN.py's vote for every given point (module docstring, `rule="peer"`)."""
+    r = window // 2
+    h, w = depth.shape
+    wp = w + 2 * r
+    # Inside the image an empty pixel is "infinitely far"; the padding is range 0 (F.unfold
+    # pads with zeros, and only negative ranges are made infinite).
+    dpad = np.zeros((h + 2 * r, wp), np.float32)
+    dpad[r : r + h, r : r + w] = np.where(depth > 0, depth, np.inf)
+    lpad = np.zeros((h + 2 * r, wp), np.int32)
+    lpad[r : r + h, r : r + w] = pred
+    dy, dx = np.divmod(np.arange(window * window), window)  # F.unfold's row-major order
+    idx = ((dy - r) * wp + (dx - r))[:, None] + ((pv.astype(np.int64) + r) * wp + pu + r)
+    nd, nl = np.take(dpad.reshape(-1), idx), np.take(lpad.reshape(-1), idx)
+    centre = (window * window) // 2
+    nd[centre] = pd  # the point's own range at the centre: distance 0
+    wy, wx = _window(window)
+    weights = np.empty((window * window, 1), np.float32)
+    weights[(wy + r) * window + wx + r, 0] = inverted_gaussian(window, sigma)
+    with np.errstate(invalid="ignore"):
+        dist = np.abs(nd - pd[None, :]) * weights
+    dist[np.isnan(dist)] = np.inf  # inf - inf does not occur (point ranges are finite)
+    order = np.argsort(dist, axis=0, kind="stable")[:k]
+    cols = np.arange(pd.shape[0])
+    lab = nl[order, cols]
+    if cutoff is not None and cutoff > 0:
+        lab = np.where(dist[order, cols] > np.float32(cutoff), num_classes, lab)
+    counts = np.zeros((num_classes + 1, pd.shape[0]), np.int32)
+    np.add.at(counts, (lab, np.broadcast_to(cols, lab.shape)), 1)
+    # argmax over classes 1 .. K-1 (neither the ignore class nor "beyond the cutoff"),
+    # the first on ties: class 1 when nothing votes.
+    return (np.argmax(counts[1:num_classes], axis=0) + 1).astype(np.int32)
 
 
 def _knn_vote(depth, pred, pd, pv, pu, own, weights, k, window, cutoff, num_classes):
@@ -481,6 +531,7 @@ def views_to_points(
     knn_window: int = 5,
     knn_sigma: float = 1.0,
     knn_cutoff: float | None = 1.0,
+    knn_rule: str = "ours",
     nla_window: int = 5,
 ) -> np.ndarray:
     """(num_points,) labels of an evaluation record's points from its views' predictions.
@@ -512,7 +563,7 @@ def views_to_points(
         if method == "knn":
             out[sel] = knn(
                 *args, k=knn_k, window=knn_window, sigma=knn_sigma, cutoff=knn_cutoff,
-                num_classes=num_classes, is_winner=winner[sel],
+                num_classes=num_classes, is_winner=winner[sel], rule=knn_rule,
             )  # fmt: skip
         else:
             out[sel] = nla(*args, window=nla_window, is_winner=winner[sel])

@@ -37,7 +37,7 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from rangeformer_jax import checkpoint, evaluation, inference, losses, models
+from rangeformer_jax import checkpoint, evaluation, inference, losses, models, pretrained
 from rangeformer_jax import config as config_lib
 from rangeformer_jax.data import datasets, pipeline
 
@@ -449,14 +449,43 @@ def prepare(config, workdir: pathlib.Path):
     return config, mesh
 
 
-def _restore(ckpt, state, shardings, loader):
+def _restore(ckpt, state, shardings, loader) -> tuple[TrainState, bool]:
+    """(the newest restorable checkpoint's state, True), or (`state`, False) without one."""
     restored = ckpt.restore(jax.tree.map(_abstract, state, shardings))
     if restored is None:
-        return state
+        return state, False
     state, data_state, at = restored
-    loader.set_state(data_state)
+    if data_state is not None:  # None: a workdir made from weights (released.py)
+        loader.set_state(data_state)
     log.info("resumed from step %d in %s", at, ckpt.directory)
-    return state
+    return state, True
+
+
+def init_from(config, state: TrainState, shardings, workdir: pathlib.Path) -> TrainState:
+    """`state` with the params and BatchNorm statistics of `model.init_from` (converted:
+    pretrained.py); the report is printed and written to WORKDIR/init_from.txt."""
+    current = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
+    new, report = pretrained.load_variables(config.model.init_from, config.model, current)
+    if jax.process_index() == 0:
+        print(report, flush=True)
+        (workdir / pretrained.REPORT_FILE).write_text(report + "\n")
+    params = _place(new["params"], state.params, shardings.params)
+    stats = _place(new.get("batch_stats", {}), state.batch_stats, shardings.batch_stats)
+    return state.replace(params=params, batch_stats=stats)
+
+
+def _place(tree, like, shardings):
+    """`tree` (numpy, `like`'s structure) as global arrays of `like`'s dtypes on `shardings`;
+    each process supplies its own shards (multi-host)."""
+    treedef = jax.tree.structure(like)
+    leaves = []
+    for x, ref, s in zip(
+        treedef.flatten_up_to(tree), jax.tree.leaves(like), jax.tree.leaves(shardings),
+        strict=True,
+    ):  # fmt: skip
+        host = np.asarray(x, ref.dtype)
+        leaves.append(jax.make_array_from_callback(ref.shape, s, host.__getitem__))
+    return jax.tree.unflatten(treedef, leaves)
 
 
 @dataclasses.dataclass
@@ -499,7 +528,9 @@ def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
     ckpt = checkpoint.Checkpoints(
         workdir / checkpoint.CHECKPOINT_DIR, config.ckpt.keep, config.ckpt.async_save
     )
-    state = _restore(ckpt, state, shardings, loader)
+    state, resumed = _restore(ckpt, state, shardings, loader)
+    if config.model.init_from and not resumed:
+        state = init_from(config, state, shardings, workdir)
     step_fn = make_train_step(config, model, tx, mesh, shardings)
     mlog = MetricsLog(workdir, config.train.tensorboard)
     return Run(config, mesh, loader, steps, model, state, shardings, step_fn, ckpt, mlog)

@@ -180,6 +180,32 @@ DATASETS: dict[str, Dataset] = {
 }
 
 
+# Input statistics other than a dataset's own, by `data.normalization` name, in our channel
+# order (x, y, z, depth, intensity). "cenet": CENet's senet-512.yml sensor statistics
+# (img_means / img_stds, there ordered range, x, y, z, remission), which the SemanticKITTI
+# models released by CENet's authors (and FIDNet trained with its code) expect.
+NORMALIZATIONS: dict[str, tuple[np.ndarray, np.ndarray]] = {
+    "cenet": (
+        np.array([-0.1023471, 0.4952, -1.0545, 11.71279, 0.2877], np.float32),
+        np.array([12.295865, 9.4287, 0.8643, 10.24, 0.1450], np.float32),
+    ),
+}
+
+
+def normalization(data) -> tuple[np.ndarray, np.ndarray]:
+    """(mean, std) [5] of the input channels: `data.normalization` is "dataset" (the
+    registry's statistics of data.dataset) or a name of :data:`NORMALIZATIONS`."""
+    name = str(data.get("normalization") or "dataset")
+    if name == "dataset":
+        ds = get(data.dataset)
+        return ds.mean, ds.std
+    if name not in NORMALIZATIONS:
+        raise ValueError(
+            f"config.data.normalization={name!r}: 'dataset' or one of {sorted(NORMALIZATIONS)}"
+        )
+    return NORMALIZATIONS[name]
+
+
 def get(name: str) -> Dataset:
     """The registered dataset called `name`."""
     try:

@@ -190,6 +190,7 @@ class TrainTransform:
         self.records = list(records)
         self.shuffle = bool(data.shuffle)
         self.dataset = datasets.get(data.dataset)
+        self.norm = datasets.normalization(data)
 
     def _read(self, index: int) -> dict:
         rec = self.dataset.load(self.records[index])
@@ -215,7 +216,7 @@ class TrainTransform:
                 paste_classes=o.paste_classes, checkerboard=o.checkerboard,
             )  # fmt: skip
         out = {
-            "range_image": normalize(pair["image"], self.dataset.mean, self.dataset.std),
+            "range_image": normalize(pair["image"], *self.norm),
             "label": pair["label"].astype(np.int32, copy=False),
         }
         if o.panoptic:
@@ -391,7 +392,7 @@ def eval_record(
     Also the building block for test-time augmentation: transform `points`, call again.
     Points that cannot be placed (non-finite, origin) get point_view = -1.
     """
-    ds = datasets.get(data.dataset)
+    norm = datasets.normalization(data)
     allocator.tune_allocator()
     points = np.asarray(points)
     n = points.shape[0]
@@ -437,16 +438,17 @@ def eval_record(
             sub, h, w, z_views, data.fov_up, data.fov_down, labels=np.take(sem, idx)
         )
         for z, proj in enumerate(projs):
-            _fill_view(rec, s * z_views + z, proj, idx, ds, inst_all)
+            _fill_view(rec, s * z_views + z, proj, idx, norm, inst_all)
     placed = np.flatnonzero(rec.point_view[:n] >= 0)
     xyz = np.take(points[:, :3], placed, axis=0).astype(np.float32)
     rec.point_range[placed] = np.sqrt(np.einsum("ij,ij->i", xyz, xyz))
     return rec
 
 
-def _fill_view(rec: EvalRecord, k: int, proj, idx: np.ndarray, ds, inst_all) -> None:
-    """View k of the record from one projection of the sub-cloud whose points are idx."""
-    rec.range_image[k] = normalize(proj.image, ds.mean, ds.std)
+def _fill_view(rec: EvalRecord, k: int, proj, idx: np.ndarray, norm, inst_all) -> None:
+    """View k of the record from one projection of the sub-cloud whose points are idx;
+    `norm` the input's (mean, std)."""
+    rec.range_image[k] = normalize(proj.image, *norm)
     rec.label[k] = proj.label
     rec.range[k] = proj.image[..., 3]
     occupied = proj.proj_idx >= 0

@@ -44,6 +44,7 @@ def build(model_config: Mapping[str, Any], axis_name: str | None = None):
     name = cfg.pop("name", "rangeformer")
     if name not in NETWORKS:
         raise ValueError(f"model.name={name!r}: choose from {NETWORKS}")
+    cfg.pop("init_from", None)  # where the weights come from, not the network's shape
     if axis_name is not None:
         cfg["overrides"] = {**dict(cfg.get("overrides") or {}), "axis_name": axis_name}
     if name == "rangeformer":

@@ -119,7 +119,14 @@ class ConversionReport:
             f"mismatched {len(self.mismatched)}, unexpected {len(self.unexpected)}, "
             f"missing {len(self.missing)}"
         ]
-        lines += [f"  skipped    {k}: {why}" for k, why in self.skipped]
+        by_reason: dict[str, list[str]] = {}
+        for k, why in self.skipped:
+            by_reason.setdefault(why, []).append(k)
+        for why, keys in by_reason.items():
+            if len(keys) > 3:  # e.g. every BatchNorm's num_batches_tracked: one line
+                lines.append(f"  skipped    {len(keys)} keys ({keys[0]}, ...): {why}")
+            else:
+                lines += [f"  skipped    {k}: {why}" for k in keys]
         lines += [f"  mismatched {k} -> {d}: {s} vs ours {t}" for k, d, s, t in self.mismatched]
         lines += [f"  unexpected {k}" for k in self.unexpected]
         return "\n".join(lines)
@@ -505,23 +512,3 @@ def convert_peer(
     if strict and (report.unexpected or report.mismatched):
         raise ValueError("convert_peer(strict=True) failed:\n" + report.summary())
     return _unflatten(flat), report
-
-
-def load_torch_state_dict(path: str) -> dict[str, np.ndarray]:
-    """Read a ``.pth``/``.bin`` (torch) or ``.safetensors`` checkpoint into numpy arrays."""
-    import pathlib
-
-    p = pathlib.Path(path)
-    if not p.is_file():
-        raise ValueError(f"load_torch_state_dict: no such file {path}")
-    if p.suffix == ".safetensors":
-        from safetensors.numpy import load_file
-
-        return dict(load_file(str(p)))
-    import torch
-
-    sd = torch.load(str(p), map_location="cpu", weights_only=True)
-    for wrapper in ("state_dict", "model"):
-        if isinstance(sd, Mapping) and wrapper in sd and isinstance(sd[wrapper], Mapping):
-            sd = sd[wrapper]
-    return {k: _to_numpy(v) for k, v in sd.items() if hasattr(v, "shape")}

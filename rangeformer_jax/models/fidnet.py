@@ -34,9 +34,9 @@ Input (``peer_input``): False feeds all 6 of our channels, normalised as the dat
 registry says (``data/datasets.py``). True selects and reorders ours into the peers' 5
 (range = our depth, x, y, z, remission = our intensity; existence dropped) so that the
 peers' checkpoints apply (``convert.convert_peer``). Such a checkpoint expects its own
-normalisation, (v - mean) / std with :data:`PEER_KITTI_MEAN` / :data:`PEER_KITTI_STD`
-(senet-512.yml) and 0 on empty pixels; our SemanticKITTI statistics differ
-(``projection.KITTI_MEAN``), so fine-tune, or feed images normalised with those.
+normalisation, (v - mean) / std with senet-512.yml's statistics and 0 on empty pixels:
+``data.normalization = "cenet"`` (``data/datasets.py``; our SemanticKITTI statistics
+differ). ``released.py`` makes a workdir of such a checkpoint with all of that set.
 
 Parameter names follow the PyTorch state_dict (``conv1/conv``, ``conv1/bn``,
 ``layer2/block_0/downsample_conv``, ``semantic_output``, ``aux_head1`` ...), so that the
@@ -91,9 +91,6 @@ VARIANTS: dict[str, dict[str, Any]] = {
     ),
 }
 
-# senet-512.yml's sensor statistics, in the peers' channel order (range, x, y, z, remission).
-PEER_KITTI_MEAN = np.array([11.71279, -0.1023471, 0.4952, -1.0545, 0.2877], np.float32)
-PEER_KITTI_STD = np.array([10.24, 12.295865, 9.4287, 0.8643, 0.1450], np.float32)
 # Our channels (data/projection.py CHANNELS) that make the peers' 5: depth, x, y, z, intensity.
 PEER_CHANNELS = (3, 0, 1, 2, 4)
 
