@@ -20,7 +20,8 @@ it cannot read its own trainer's file).
 Ours: ``launch.py --mode=import`` (``released.import_checkpoint``) makes a workdir of the
 file with configs/released.py, then ``--mode=predict`` writes the per-point labels
 (``inference.predict_workdir``) and ``--mode=eval`` scores them. Compared: the per-point
-labels of every scan, under ``inference.knn_rule = "peer"`` (the workdir's) and "ours".
+labels of every scan, under ``inference.knn_rule = "peer"`` (the workdir's) and "ours"
+(which differs by design: postprocess.py's docstring).
 tests/test_released.py asserts the bounds.
 """
 
@@ -245,27 +246,10 @@ def agreement(ours: dict, theirs: dict) -> dict:
     return {"scans": len(theirs), "points": n, "differ": diff, "fraction": diff / max(n, 1)}
 
 
-def where_rules_differ(name: str, theirs: np.ndarray, kitti_root, window: int = 7) -> np.ndarray:
-    """(N,) bool: the points of scan `name` where our kNN rule may differ from KNN.py's by
-    design (postprocess.py): the point won its pixel (ours keeps the pixel's label, KNN.py
-    votes it), its window reaches past the image's edge (KNN.py's zero padding), or
-    KNN.py gave class 1 (its answer when nothing votes)."""
-    from rangeformer_jax.data import projection
-
-    points = np.fromfile(
-        pathlib.Path(kitti_root) / "sequences" / SEQUENCE / "velodyne" / f"{name}.bin", np.float32
-    ).reshape(-1, 4)  # fmt: skip
-    proj = projection.rasterize(points, 64, 512, 3.0, -25.0)
-    r = window // 2
-    edge = (proj.v < r) | (proj.v >= 64 - r) | (proj.u < r) | (proj.u >= 512 - r)
-    return proj.is_winner | edge | (L.SEMANTIC_KITTI.lut()[theirs] == 1)
-
-
 def compare(network: str, kitti_root, tmp: pathlib.Path, rules=("peer", "ours"), as_is=True):
     """{(rule, side): agreement, with our eval's point mIoU}, where side is "fixed" (CENet's
     user.py with the first point's mask fixed: `_laserscan`) or "as is"; "theirs_point_miou":
-    the fixed side's labels scored by our metric; "unexplained": the rule "ours"
-    differences from the fixed side outside `where_rules_differ`."""
+    the fixed side's labels scored by our metric."""
     ckpt = write_trainer_checkpoint(network, tmp / "model")
     sides = {"fixed": run_cenet_user(network, kitti_root, tmp / "model", tmp / "fixed", True)}
     if as_is:
@@ -276,11 +260,6 @@ def compare(network: str, kitti_root, tmp: pathlib.Path, rules=("peer", "ours"),
         ours, result = run_ours(network, ckpt, kitti_root, tmp / "workdir", rule)
         for side, theirs in sides.items():
             rows[rule, side] = {**agreement(ours, theirs), "point_miou": result["point_miou"]}
-        if rule == "ours":
-            rows["unexplained"] = sum(
-                int(((ours[k] != fixed[k]) & ~where_rules_differ(k, fixed[k], kitti_root)).sum())
-                for k in fixed
-            )
     return rows
 
 
@@ -321,8 +300,6 @@ def main(argv=None):
                 )
         notes.append(
             f"{net}: CENet's labels (fixed) scored by our metric: {rows['theirs_point_miou']:.6f}"
-            f" mIoU; rule ours: {rows['unexplained']} of its {rows['ours', 'fixed']['differ']}"
-            " differences lie outside the points where the rules differ by design"
         )
     print("\n" + "\n".join(notes))
 

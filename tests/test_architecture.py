@@ -1,8 +1,8 @@
 """The package's structure, drawn from its imports: layers, no circles, one home per concept.
 
 Layers, lowest first (an import may only go to the same layer or a lower one):
-  data -> models -> config -> losses / metrics / postprocess / viz / checkpoint
-  -> inference / evaluation / export -> train.
+  data -> models -> config -> losses / metrics / postprocess / viz / checkpoint /
+  pretrained -> inference / evaluation / export -> train -> released.
 Lazy imports inside functions count like top-level ones.
 """
 
@@ -30,10 +30,12 @@ LAYERS = {
     "rangeformer_jax.postprocess": 3,
     "rangeformer_jax.viz": 3,
     "rangeformer_jax.checkpoint": 3,
+    "rangeformer_jax.pretrained": 3,
     "rangeformer_jax.inference": 4,
     "rangeformer_jax.evaluation": 4,
     "rangeformer_jax.export": 4,
     "rangeformer_jax.train": 5,
+    "rangeformer_jax.released": 6,
 }
 
 
