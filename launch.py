@@ -133,10 +133,13 @@ def run(f) -> int:
         info = released.import_checkpoint(f.config, f.input, f.workdir)
         print(f"{f.workdir}: {info['network']} from {info['source']} (epoch {info['epoch']})")
         return 0
+    cli_keys = set(config_flags.get_override_values(FLAGS["config"]))
     if f.mode == "eval":
         from rangeformer_jax import evaluation
 
-        evaluation.evaluate_workdir(f.config, f.workdir, split=f.split, visualize=f.visualize)
+        evaluation.evaluate_workdir(
+            f.config, f.workdir, split=f.split, visualize=f.visualize, cli_keys=cli_keys
+        )
         return 0
     if not f.output_dir:
         raise app.UsageError("--mode=predict needs --output_dir")
@@ -144,12 +147,13 @@ def run(f) -> int:
 
     if f.input:
         failures = inference.predict_files(
-            f.config, f.workdir, f.input, f.output_dir, visualize=f.visualize
+            f.config, f.workdir, f.input, f.output_dir, visualize=f.visualize, cli_keys=cli_keys
         )
     else:
         failures = inference.predict_workdir(
-            f.config, f.workdir, f.output_dir, split=f.split, visualize=f.visualize
-        )
+            f.config, f.workdir, f.output_dir, split=f.split, visualize=f.visualize,
+            cli_keys=cli_keys,
+        )  # fmt: skip
     return 1 if failures else 0
 
 

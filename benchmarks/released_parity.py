@@ -227,11 +227,10 @@ def run_ours(network: str, checkpoint_file, kitti_root, workdir, knn_rule: str =
     run_cenet_user's, eval result)."""
     workdir = pathlib.Path(workdir)
     config = released_config(network, kitti_root)
-    if not (workdir / "config.json").is_file():
-        released.import_checkpoint(config, checkpoint_file, workdir)
     out = workdir / f"predict_{knn_rule}"
-    quiet = contextlib.redirect_stdout(io.StringIO())
-    with quiet:
+    with contextlib.redirect_stdout(io.StringIO()):  # the import's report, the settings
+        if not (workdir / "config.json").is_file():
+            released.import_checkpoint(config, checkpoint_file, workdir)
         failures = inference.predict_workdir(config, workdir, out, knn_rule=knn_rule)
         result = evaluation.evaluate_workdir(config, workdir, knn_rule=knn_rule)
     assert not failures, failures

@@ -241,6 +241,26 @@ BENCHES = (
         backend="cpu",
     ),
     Bench(
+        "released_parity",
+        "Released CENet / FIDNet models against CENet's inference (CPU)",
+        (),
+        ("--networks", "fidnet"),
+        "A checkpoint written by CENet's trainer.py (random weights, BatchNorm statistics "
+        "calibrated on the scans, numpy scalars in its info) made a workdir by "
+        "`launch.py --mode=import` (configs/released.py) and labelled by our predict mode, "
+        "against CENet's unmodified user.py (parser.py, laserscan.py, ResNet.py / Fid.py, "
+        "KNN.py) on the three shared scans at 64x512: points whose labels differ, under "
+        "the peers' kNN rule (`inference.knn_rule = \"peer\"`, the workdir's) and ours. "
+        '"fixed": CENet\'s laserscan.py with its mask `proj_idx > 0` read as `>= 0`; as is, '
+        "it zeroes the input pixel won by a scan's first point (tests/test_released.py). "
+        "Our eval's mIoU is printed beside CENet's labels scored by the same metric. Our rule "
+        "differs by design (postprocess.py): a point that won its pixel keeps the pixel's "
+        "label, the pixel argmax never picks the ignore class, and a vote that ties or is "
+        "empty keeps the point's own pixel label; with a random network's many tied votes "
+        "that changes 12% of points.",
+        backend="cpu",
+    ),
+    Bench(
         "ablation",
         "RangeAug and RangePost on three networks, demo scale",
         (),

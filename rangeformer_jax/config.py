@@ -218,7 +218,9 @@ def inference_config() -> ml_collections.ConfigDict:
     # class, ignore included); postprocess.py's docstring lists the differences.
     c.knn_rule = "ours"
     c.nla_window = 5  # FIDNet NLA search window
-    c.tta_votes = 1  # test-time augmentation votes (1 = off)
+    # Test-time augmentation votes (1 = off). None: the mode's default, 1, or in predict
+    # mode eval.predict_tta_votes; a value set here (or on the command line) wins everywhere.
+    c.tta_votes = config_dict.placeholder(int)
     # The TTA transforms: rotation about z, flips, jitter N(0, std) clipped (metres).
     c.tta_seed = 0
     c.tta_jitter_std = 0.1
@@ -238,7 +240,8 @@ def eval_config() -> ml_collections.ConfigDict:
     # Validation during training overrides these inference options to be cheaper; the
     # final validation of a run and --mode=eval use the inference group as it is.
     c.during_training = ml_collections.ConfigDict({"num_sub": 1})
-    c.predict_tta_votes = 11  # inference.tta_votes of predict mode (benchmark submissions)
+    # predict mode's TTA votes (benchmark submissions) where inference.tta_votes is not set
+    c.predict_tta_votes = 11
     c.max_visualize = 4  # --visualize draws this many scans
     return c
 

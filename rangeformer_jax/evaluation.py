@@ -193,12 +193,13 @@ def write(result: dict, out_dir: pathlib.Path, stem: str) -> None:
 
 def evaluate_workdir(
     config, workdir, split=None, visualize: bool = False, step: str | int = "best",
-    max_scans: int | None = None, **options,
+    max_scans: int | None = None, cli_keys=(), **options,
 ) -> dict:  # fmt: skip
     """`--mode=eval`: the scores of a workdir's model (module docstring) on `split`
     (default "val") with the config's inference options (and `options` overrides).
 
-    Prints the settings and the table and writes WORKDIR/eval/<split>_<postprocess>.{json,
+    Prints the settings (and where each came from: `cli_keys`, the config keys given on the
+    command line) and the table and writes WORKDIR/eval/<split>_<postprocess>.{json,
     txt} (pictures under WORKDIR/eval/viz/ with `visualize`). Returns the result."""
     workdir = pathlib.Path(workdir)
     cfg = inference.resolve_config(config, workdir)
@@ -211,7 +212,9 @@ def evaluate_workdir(
         viz_dir=out_dir / "viz" if visualize else None,
         max_visualize=int(cfg.eval.get("max_visualize", 4)),
     )  # fmt: skip
-    inference.print_settings("eval", result["settings"])
+    sources = inference.option_sources(cfg, "eval", cli_keys, options)
+    inference.print_settings("eval", result["settings"], sources)
+    result["settings_sources"] = sources
     stem = f"{result['settings']['split']}_{predictor.defaults.postprocess}"
     write(result, out_dir, stem)
     print(result["table"])

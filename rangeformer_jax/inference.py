@@ -49,7 +49,7 @@ import math
 import pathlib
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import Any
 
 import jax
@@ -113,6 +113,8 @@ def resolve_options(config, overrides: Mapping[str, Any] | None = None) -> Optio
     d.update({k: v for k, v in overrides.items() if v is not None or k == "tta_transforms"})
     if d["str_views"] is None:
         d["str_views"] = int(config.data.str_views)
+    if d["tta_votes"] is None:
+        d["tta_votes"] = 1
     o = Options(**{k: v for k, v in d.items() if k in fields})
     _check_options(o, int(config.data.width))
     return o
@@ -518,9 +520,37 @@ def report_failure(failures: list, path, err: Exception) -> None:
     print(f"error: skipping scan {msg}", file=sys.stderr)
 
 
-def print_settings(mode: str, settings: Mapping[str, Any]) -> None:
-    """One line with the settings a score or a submission was made with."""
+def print_settings(
+    mode: str, settings: Mapping[str, Any], sources: Mapping[str, str] | None = None
+) -> None:
+    """One line with the settings a score or a submission was made with, and one saying
+    where each inference setting that is not the default came from."""
     print(f"{mode} settings: " + json.dumps(settings, sort_keys=True), file=sys.stderr)
+    if sources:
+        print(f"{mode} settings from: " + json.dumps(dict(sources), sort_keys=True),
+              file=sys.stderr)  # fmt: skip
+
+
+def option_sources(
+    cfg, mode: str, cli_keys: Collection[str] = (), options: Mapping[str, Any] | None = None
+) -> dict[str, str]:
+    """Where each inference option of `cfg` (a resolved eval / predict config) comes from,
+    for the options that are not at their default: "argument" (a Python keyword of the
+    call), "command line" (`cli_keys`, e.g. {"inference.tta_votes"}), "config file", or
+    "predict default" (tta_votes from eval.predict_tta_votes in predict mode)."""
+    defaults = config_lib.inference_config().to_dict()
+    given = dict(cfg.get("inference") or {})
+    out = {}
+    for key, default in defaults.items():
+        if options and options.get(key) is not None:
+            out[key] = "argument"
+        elif f"inference.{key}" in cli_keys:
+            out[key] = "command line"
+        elif key == "tta_votes" and given.get(key) is None and mode == "predict":
+            out[key] = "predict default (eval.predict_tta_votes)"
+        elif given.get(key, default) != default:
+            out[key] = "config file"
+    return out
 
 
 def _predict_scan(predictor: Predictor, ds, rec):
@@ -537,7 +567,7 @@ def _predict_scan(predictor: Predictor, ds, rec):
 
 def predict_workdir(
     config, workdir, output_dir, split=None, visualize: bool = False, step: str | int = "best",
-    **options,
+    cli_keys: Collection[str] = (), **options,
 ) -> list[str]:  # fmt: skip
     """Label every scan of `split` (default "val"; "test" for benchmark submissions) and
     write the benchmark layout under `output_dir`:
@@ -548,8 +578,10 @@ def predict_workdir(
         panoptic models also OUT/panoptic_submission/ (panoptic/<split>/<token>_panoptic.npz
         and <split>/submission.json with task "segmentation"), the panoptic challenge's zip.
 
-    TTA votes default to eval.predict_tta_votes (11). The settings used are printed and
-    written to OUT/settings.json. Pictures of the first scans go to OUT/viz/ with
+    TTA votes default to eval.predict_tta_votes (11) unless inference.tta_votes (or the
+    `tta_votes` argument) is set. The settings used, and where each came from (`cli_keys`:
+    the config keys given on the command line), are printed and written to
+    OUT/settings.json. Pictures of the first scans go to OUT/viz/ with
     `visualize`. A scan that cannot be read is reported on stderr and in the log, skipped,
     and listed in the returned failures (also OUT/failures.txt); the others are still
     written. Returns the list of failures (empty = success).
@@ -561,7 +593,9 @@ def predict_workdir(
     records = ds.scan_records(cfg.data, split, require_labels=False)
     name = datasets.split_name(cfg.data, split)
     settings = {"split": name, "step": int(predictor.step), **predictor.defaults.settings()}
-    print_settings("predict", settings)
+    sources = option_sources(cfg, "predict", cli_keys, options)
+    print_settings("predict", settings, sources)
+    settings["sources"] = sources
     failures: list[str] = []
     n_vis = 0
     bar = progress(len(records), f"predict {name}", cfg)
@@ -586,7 +620,8 @@ def _predict_setup(config, workdir, step, options: dict):
     cfg = resolve_config(config, pathlib.Path(workdir))
     ev = config_lib.eval_config()
     ev.update(dict(cfg.get("eval", {}) or {}))
-    options = {"tta_votes": int(ev.predict_tta_votes), **options}
+    if options.get("tta_votes") is None and cfg.inference.get("tta_votes") is None:
+        options = {**options, "tta_votes": int(ev.predict_tta_votes)}
     return cfg, ev, Predictor.from_workdir(workdir, step, config=cfg, **options)
 
 
@@ -659,19 +694,21 @@ def _stem(path: pathlib.Path) -> str:
 
 def predict_files(
     config, workdir, inputs: str, output_dir, visualize: bool = False, step: str | int = "best",
-    **options,
+    cli_keys: Collection[str] = (), **options,
 ) -> list[str]:  # fmt: skip
     """Label every point file `inputs` matches (a file, a folder or a glob; KITTI `.bin`,
     nuScenes `.pcd.bin`, `.npy` N x >=4 float) and write OUT/<name>.label (uint32 raw ids
     in the SemanticKITTI format; instance ids in the upper 16 bits for panoptic models),
     pictures under OUT/viz/ with `visualize`, and OUT/settings.json. Unreadable files are
-    reported, skipped and listed (the returned failures, OUT/failures.txt). TTA votes as
-    predict mode's (eval.predict_tta_votes)."""
+    reported, skipped and listed (the returned failures, OUT/failures.txt). TTA votes and
+    settings as `predict_workdir`'s."""
     out = pathlib.Path(output_dir)
     files = expand_inputs(inputs)
     cfg, ev, predictor = _predict_setup(config, workdir, step, options)
     settings = {"input": str(inputs), "step": int(predictor.step), **predictor.defaults.settings()}
-    print_settings("predict", settings)
+    sources = option_sources(cfg, "predict", cli_keys, options)
+    print_settings("predict", settings, sources)
+    settings["sources"] = sources
     failures: list[str] = []
     n_vis = 0
     stems = [_stem(p) for p in files]

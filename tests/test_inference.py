@@ -405,3 +405,38 @@ def test_predict_any_point_files(trained, synthetic_root, tmp_path, capsys):
     assert [p.name for p in glob_only] == ["a.bin", "broken.bin"]
     with pytest.raises(FileNotFoundError, match="no point files"):
         inference.expand_inputs(str(tmp_path / "nothing" / "*.bin"))
+
+
+def test_an_explicit_tta_votes_wins_in_every_mode_and_says_so(trained, tmp_path, capsys):
+    """inference.tta_votes unset: eval and the notebook use 1 vote, predict
+    eval.predict_tta_votes. Set (config or command line), it is what every mode uses; the
+    printed settings say where each non-default value came from."""
+    cfg, workdir, _ = trained
+    import ml_collections
+
+    c = ml_collections.ConfigDict(cfg.to_dict())
+    c.eval.predict_tta_votes = 2
+    inference.predict_workdir(c, workdir, tmp_path / "default", split="val")
+    saved = json.loads((tmp_path / "default" / "settings.json").read_text())
+    assert saved["tta_votes"] == 2
+    assert saved["sources"]["tta_votes"] == "predict default (eval.predict_tta_votes)"
+    c.inference.tta_votes = 1  # as --config.inference.tta_votes=1 sets it
+    inference.predict_workdir(
+        c, workdir, tmp_path / "set", split="val", cli_keys={"inference.tta_votes"}
+    )
+    saved = json.loads((tmp_path / "set" / "settings.json").read_text())
+    assert saved["tta_votes"] == 1 and saved["sources"]["tta_votes"] == "command line"
+    assert "predict settings from: " in capsys.readouterr().err
+    c.inference.tta_votes = 2
+    result = evaluation.evaluate_workdir(c, workdir, max_scans=1)
+    assert result["settings"]["tta_votes"] == 2
+    assert result["settings_sources"] == {
+        "num_sub": "config file", "str_views": "config file", "tta_votes": "config file"
+    }  # fmt: skip
+    notebook = inference.Predictor.from_workdir(
+        workdir, config=inference.resolve_config(c, workdir)
+    )
+    assert notebook.defaults.tta_votes == 2
+    c.inference.tta_votes = None
+    unset = inference.Predictor.from_workdir(workdir, config=inference.resolve_config(c, workdir))
+    assert unset.defaults.tta_votes == 1
