@@ -108,11 +108,12 @@ def main(argv):
     logging.getLogger("rangeformer_jax").setLevel(logging.INFO)
     from rangeformer_jax.config import ConfigError
     from rangeformer_jax.data.semantic_kitti import DataError
+    from rangeformer_jax.inference import SensorFitError
     from rangeformer_jax.pretrained import WeightsError
 
     try:
         return run(FLAGS)
-    except (ConfigError, DataError, WeightsError, FileNotFoundError) as e:
+    except (ConfigError, DataError, WeightsError, SensorFitError, FileNotFoundError) as e:
         if _verbose():
             raise
         _fail(str(e))

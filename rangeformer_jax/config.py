@@ -64,6 +64,9 @@ def data_config() -> ml_collections.ConfigDict:
     c.height = 64
     c.width = 2048
     c.fov_up, c.fov_down = projection.KITTI_FOV
+    # A sensor preset (data/sensors.py: kitti, hdl64e, hdl32e, vlp16, vlp32c, os1-64,
+    # os1-128) sets fov_up / fov_down and the raw intensity scale of point files; "": none.
+    c.sensor = ""
     # STR (paper §3.3): Z azimuth views; training sees one random view of W/Z columns,
     # evaluation stacks all Z. 1 = off.
     c.str_views = 1
@@ -225,6 +228,10 @@ def inference_config() -> ml_collections.ConfigDict:
     c.tta_seed = 0
     c.tta_jitter_std = 0.1
     c.tta_jitter_clip = 0.3
+    # Each scan against the projection and normalisation (data/projection.py sensor_fit:
+    # points outside the vertical field of view, intensity and range scale): "warn" once
+    # per run with the numbers, "strict" stops (exit 2), "off".
+    c.fit_check = "warn"
     c.votes_per_batch = 1  # TTA votes stacked in one forward call (batch = V * this)
     c.point_bucket = 16384  # per-point arrays are padded to a multiple of this
     # Compute-dtype policy of the forward (models/options.py: float32, bfloat16,
@@ -379,7 +386,7 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
     `num_devices`: the size of the data mesh axis (default: config.mesh.data, or all
     devices); the global batch must split evenly across it."""
     from rangeformer_jax import models
-    from rangeformer_jax.data import datasets
+    from rangeformer_jax.data import datasets, sensors
 
     for group in GROUPS:
         if group not in config:
@@ -391,6 +398,8 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
     try:
         datasets.get(config.data.dataset)
         datasets.normalization(config.data)
+        if config.data.get("sensor"):
+            sensors.get(config.data.sensor)
         models.check_model_config(config.model)
     except ValueError as e:
         raise ConfigError(str(e)) from None

@@ -113,6 +113,7 @@ def evaluate(
         records = records[:max_scans]
     scores = _Scores(ds.label_set, predictor.panoptic)
     failures: list[str] = []
+    fits: dict[str, dict] = {}
     n_scans = n_unlabelled = 0
     name = datasets.split_name(data, split)
     cfg = predictor.config if progress else {"train": {"progress_bar": False}}
@@ -127,8 +128,12 @@ def evaluate(
         if scan["semantic"] is None:
             n_unlabelled += 1
             continue
-        res = predictor.predict(scan["points"], scan["semantic"], scan["instance"])
+        res = predictor.predict(
+            scan["points"], scan["semantic"], scan["instance"], source=str(rec.scan_path)
+        )
         scores.add(res, scan["semantic"], scan["instance"], scan.get("raw"))
+        if res.fit is not None:
+            fits[ds.scan_name(rec)] = inference.fit_summary(res.fit)
         if viz_dir is not None and n_scans < max_visualize:
             inference.save_pictures(
                 viz_dir, ds.scan_name(rec), scan["points"], res.labels, scan["semantic"],
@@ -141,7 +146,9 @@ def evaluate(
             f"no labelled scan could be evaluated in split {split!r} "
             f"({n_unlabelled} unlabelled, {len(failures)} failed)"
         )
-    return _result(scores, predictor, ds.label_set, name, n_scans, n_unlabelled, failures)
+    result = _result(scores, predictor, ds.label_set, name, n_scans, n_unlabelled, failures)
+    result["fit"] = fits  # per scan: clamped points and what does not fit the projection
+    return result
 
 
 def _result(scores: _Scores, predictor, label_set, name, n_scans, n_unlabelled, failures):

@@ -59,13 +59,19 @@ import numpy as np
 from rangeformer_jax import checkpoint, models
 from rangeformer_jax import config as config_lib
 from rangeformer_jax import postprocess as pp
-from rangeformer_jax.data import datasets, pipeline, semantic_kitti
+from rangeformer_jax.data import datasets, pipeline, projection, semantic_kitti, sensors
 from rangeformer_jax.data.labels import IGNORE_ID
+from rangeformer_jax.data.point_files import expand_inputs, read_point_file, scan_format
 from rangeformer_jax.models import options as model_options
 
 log = logging.getLogger("rangeformer_jax")
 
 POSTPROCESS = ("none", "knn", "nla")
+FIT_CHECKS = ("warn", "strict", "off")
+
+
+class SensorFitError(Exception):
+    """A scan that does not fit the model's projection, with inference.fit_check="strict"."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,6 +93,7 @@ class Options:
     tta_jitter_clip: float
     votes_per_batch: int
     point_bucket: int
+    fit_check: str = "warn"
     dtype: str | None = None  # compute-dtype policy of the forward; None = model.dtype
     tta_transforms: tuple | None = None  # explicit [(mat 3x3, shift 3)] list (tests)
 
@@ -123,6 +130,8 @@ def resolve_options(config, overrides: Mapping[str, Any] | None = None) -> Optio
 def _check_options(o: Options, width: int) -> None:
     if o.postprocess not in POSTPROCESS:
         raise ValueError(f"postprocess={o.postprocess!r}: choose one of {POSTPROCESS}")
+    if o.fit_check not in FIT_CHECKS:
+        raise ValueError(f"fit_check={o.fit_check!r}: choose one of {FIT_CHECKS}")
     if o.knn_rule not in pp.KNN_RULES:
         raise ValueError(f"knn_rule={o.knn_rule!r}: choose one of {pp.KNN_RULES}")
     if o.dtype is not None:
@@ -201,6 +210,7 @@ class Prediction:
     outputs: the identity vote's model outputs (logits, and heatmap / offset when panoptic).
     proba: (N, C) vote-averaged probabilities (when asked for or with several votes).
     instance: (N,) int32 instance ids, 0 = none (panoptic models).
+    fit: `projection.sensor_fit` of the scan, with its "problems" (None: fit_check off).
     """
 
     labels: np.ndarray
@@ -209,6 +219,7 @@ class Prediction:
     outputs: dict
     proba: np.ndarray | None = None
     instance: np.ndarray | None = None
+    fit: dict | None = None  # how the scan fits the projection (`Predictor.check_fit`)
 
 
 class Predictor:
@@ -239,6 +250,7 @@ class Predictor:
             )
         self.panoptic = bool(config.model.get("panoptic", False))
         self.defaults = resolve_options(config, options)
+        self.fit_warned = False
         self._forwards: dict = {}
         self._data_configs: dict = {}
         self.last_timing: dict[str, float] = {}
@@ -361,17 +373,39 @@ class Predictor:
 
     # ------------------------------------------------------------------ public
 
+    def check_fit(self, points: np.ndarray, opts: Options, source: str | None = None) -> dict:
+        """`projection.sensor_fit` of a scan against this model's projection and input
+        normalisation, with its "problems": warned about once per Predictor (the first
+        scan that has any), or raised (SensorFitError) with fit_check="strict"."""
+        d = self.config.data
+        up, down = float(d.fov_up), float(d.fov_down)
+        fit = projection.sensor_fit(points, up, down, *datasets.normalization(d))
+        fit["problems"] = projection.fit_problems(fit, up, down)
+        if fit["problems"]:
+            what = f"{source or 'a scan'} does not fit the model's projection: " + "; ".join(
+                fit["problems"]
+            )
+            if opts.fit_check == "strict":
+                raise SensorFitError(what + " (inference.fit_check='strict')")
+            if not self.fit_warned:
+                self.fit_warned = True
+                log.warning("%s. Its labels there are unreliable; later scans are not "
+                            "warned about (inference.fit_check)", what)  # fmt: skip
+        return fit
+
     def predict(
         self, points, semantic=None, instance=None, want_proba: bool = False,
-        group_instances: bool | None = None, **overrides,
+        group_instances: bool | None = None, source: str | None = None, **overrides,
     ) -> Prediction:  # fmt: skip
         """The whole prediction of one scan (points (N, >=4) x, y, z, intensity); the
         ground truth `semantic` / `instance`, when given, is rasterized into the record
         for pixel-level scores. `group_instances` (default: for panoptic models) adds the
-        instances, and their points take their instance's majority class."""
+        instances, and their points take their instance's majority class. `source` names
+        the scan in the fit check's messages."""
         opts = self.options(**overrides)
         points = _check_points(points)
         n = points.shape[0]
+        fit = None if opts.fit_check == "off" else self.check_fit(points, opts, source)
         t0 = time.perf_counter()
         records = self.rasterize(points, opts, semantic, instance)
         t1 = time.perf_counter()
@@ -394,7 +428,7 @@ class Predictor:
         labels[~placed] = self._fallback_class(labels[placed])
         result = Prediction(
             labels=labels, record=records[0], pred_views=preds[:v],
-            outputs={k: a[:v] for k, a in outputs.items()}, proba=proba,
+            outputs={k: a[:v] for k, a in outputs.items()}, proba=proba, fit=fit,
         )  # fmt: skip
         if self.panoptic if group_instances is None else group_instances:
             if not self.panoptic:
@@ -446,6 +480,9 @@ def resolve_config(config, workdir) -> ml_collections.ConfigDict:
             merged[group] = config[group].to_dict()
     d = merged["data"]
     _resolve_root(d, trained.data)
+    if d.get("sensor"):
+        sensor = sensors.get(d["sensor"])
+        d["fov_up"], d["fov_down"] = sensor.fov_up, sensor.fov_down
     cli_model = config.model.to_dict() if "model" in config else None
     # Where a run's weights came from (model.init_from) does not change the model.
     shape_of = lambda m: {k: v for k, v in json.loads(json.dumps(m)).items() if k != "init_from"}
@@ -559,10 +596,10 @@ def _predict_scan(predictor: Predictor, ds, rec):
     if pathlib.Path(rec.scan_path).stat().st_size == 0:
         log.warning("%s: empty scan; writing an empty prediction", rec.scan_path)
         inst = np.zeros(0, np.int32) if predictor.panoptic else None
-        return np.zeros((0, 4), np.float32), np.zeros(0, np.int32), inst
+        return np.zeros((0, 4), np.float32), np.zeros(0, np.int32), inst, None
     pts = ds.read_points(rec)
-    res = predictor.predict(pts)
-    return pts, res.labels, res.instance
+    res = predictor.predict(pts, source=str(rec.scan_path))
+    return pts, res.labels, res.instance, res.fit
 
 
 def predict_workdir(
@@ -595,17 +632,19 @@ def predict_workdir(
     settings = {"split": name, "step": int(predictor.step), **predictor.defaults.settings()}
     sources = option_sources(cfg, "predict", cli_keys, options)
     print_settings("predict", settings, sources)
-    settings["sources"] = sources
+    settings["sources"], settings["fit"] = sources, {}
     failures: list[str] = []
     n_vis = 0
     bar = progress(len(records), f"predict {name}", cfg)
     for rec in records:
         bar.update(1)
         try:
-            pts, sem, inst = _predict_scan(predictor, ds, rec)
+            pts, sem, inst, fit = _predict_scan(predictor, ds, rec)
         except (pipeline.DataError, ValueError, OSError) as e:
             report_failure(failures, rec.scan_path, e)
             continue
+        if fit is not None:
+            settings["fit"][ds.scan_name(rec)] = fit_summary(fit)
         ds.write_prediction(out, name, rec, sem, inst)
         if visualize and n_vis < int(ev.max_visualize) and len(pts):
             save_pictures(out / "viz", ds.scan_name(rec), pts, sem, None, cfg, predictor.label_set)
@@ -625,6 +664,14 @@ def _predict_setup(config, workdir, step, options: dict):
     return cfg, ev, Predictor.from_workdir(workdir, step, config=cfg, **options)
 
 
+def fit_summary(fit: dict) -> dict:
+    """A scan's fit as settings.json records it: what the network could not see as it
+    trained (clamped points) and what does not fit."""
+    keys = ("points", "clamped", "outside_fraction", "elevation_deg", "intensity_p99",
+            "range_ratio", "problems")  # fmt: skip
+    return {k: fit[k] for k in keys if k in fit}
+
+
 def _finish(out: pathlib.Path, settings: dict, failures: list, total: int, what: str):
     """OUT/settings.json, and OUT/failures.txt with a line on stderr when some failed."""
     out.mkdir(parents=True, exist_ok=True)
@@ -639,57 +686,9 @@ def _finish(out: pathlib.Path, settings: dict, failures: list, total: int, what:
 
 # ----------------------------------------------------------------------------- any files
 
-# Point-file formats `predict_files` reads: suffix -> (float32 fields per point, the
-# intensity's full scale). nuScenes sweeps store intensity 0-255, KITTI remission 0-1.
-SCAN_FORMATS = {".pcd.bin": (5, 255.0), ".bin": (4, 1.0), ".npy": (None, 1.0)}
-
-
-def _scan_format(path: pathlib.Path) -> str | None:
-    name = path.name.lower()
-    return next((s for s in SCAN_FORMATS if name.endswith(s)), None)
-
-
-def expand_inputs(pattern: str) -> list[pathlib.Path]:
-    """The point files a path, a folder (its files, recursively) or a glob names, sorted;
-    only files of a known format (`SCAN_FORMATS`)."""
-    import glob
-
-    path = pathlib.Path(pattern)
-    if path.is_dir():
-        found = [p for p in path.rglob("*") if p.is_file()]
-    else:
-        found = [pathlib.Path(p) for p in glob.glob(pattern, recursive=True)]
-    files = sorted(p for p in found if p.is_file() and _scan_format(p) is not None)
-    if not files:
-        raise FileNotFoundError(
-            f"--input={pattern!r}: no point files ({', '.join(SCAN_FORMATS)}) found"
-        )
-    return files
-
-
-def read_point_file(path: pathlib.Path) -> np.ndarray:
-    """(N, 4) float32 x, y, z, intensity in [0, 1] of a point file (`SCAN_FORMATS`)."""
-    fmt = _scan_format(path)
-    fields, scale = SCAN_FORMATS[fmt]
-    if fields is not None:
-        points = semantic_kitti.read_points(path, fields)[:, :4].copy()
-    else:
-        try:
-            points = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as e:
-            raise pipeline.DataError(f"{path}: not a readable .npy array ({e})") from None
-        if points.ndim != 2 or points.shape[1] < 4 or not np.issubdtype(points.dtype, np.floating):
-            raise pipeline.DataError(
-                f"{path}: expected an N x 4 float array (x, y, z, intensity), got "
-                f"{points.dtype} {points.shape}"
-            )
-        points = np.asarray(points[:, :4], np.float32).copy()
-    points[:, 3] /= scale
-    return points
-
 
 def _stem(path: pathlib.Path) -> str:
-    return path.name[: -len(_scan_format(path))]
+    return path.name[: -len(scan_format(path))]
 
 
 def predict_files(
@@ -708,7 +707,7 @@ def predict_files(
     settings = {"input": str(inputs), "step": int(predictor.step), **predictor.defaults.settings()}
     sources = option_sources(cfg, "predict", cli_keys, options)
     print_settings("predict", settings, sources)
-    settings["sources"] = sources
+    settings["sources"], settings["fit"] = sources, {}
     failures: list[str] = []
     n_vis = 0
     stems = [_stem(p) for p in files]
@@ -719,11 +718,13 @@ def predict_files(
         # Files of the same name in different folders keep their folders apart.
         name = str(path.with_name(stem)).strip("/").replace("/", "_") if stem in repeated else stem
         try:
-            points = read_point_file(path)
-            res = predictor.predict(points)
+            points = read_point_file(path, sensors.intensity_scale(cfg.data, None))
+            res = predictor.predict(points, source=str(path))
         except (pipeline.DataError, ValueError, OSError) as e:
             report_failure(failures, path, e)
             continue
+        if res.fit is not None:
+            settings["fit"][name] = fit_summary(res.fit)
         semantic_kitti.write_label(
             out / f"{name}.label", res.labels, res.instance, predictor.label_set
         )

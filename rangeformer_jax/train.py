@@ -39,7 +39,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from rangeformer_jax import checkpoint, evaluation, inference, losses, models, pretrained
 from rangeformer_jax import config as config_lib
-from rangeformer_jax.data import datasets, pipeline
+from rangeformer_jax.data import datasets, pipeline, sensors
 
 log = logging.getLogger("rangeformer_jax")
 
@@ -442,6 +442,7 @@ def prepare(config, workdir: pathlib.Path):
         jax.distributed.initialize(**distributed_options())
     config_lib.validate_config(config, mesh_size(config))
     config = ml_collections.ConfigDict(config.to_dict())
+    sensors.apply(config.data)
     config.data = datasets.prepare_root(config.data, workdir, jax.process_index())
     mesh = make_mesh(config)
     if jax.process_index() == 0:

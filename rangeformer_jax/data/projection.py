@@ -294,3 +294,71 @@ def subcloud_indices(num_points: int, num_sub: int) -> list[np.ndarray]:
     if num_sub < 1:
         raise ValueError(f"num_sub must be >= 1, got {num_sub}")
     return [np.arange(i, num_points, num_sub) for i in range(num_sub)]
+
+
+# ----------------------------------------------------------------------------- sensor fit
+
+# Above these a scan does not fit the projection (inference.fit_check warns or stops).
+FIT_MAX_OUTSIDE_FOV = 0.02  # fraction of points above fov_up or below fov_down
+FIT_MAX_INTENSITY_Z = 10.0  # the 99th-percentile intensity, in std of the normalisation
+FIT_RANGE_RATIO = 10.0  # median range against the normalisation's mean depth, either way
+
+
+def sensor_fit(points: np.ndarray, fov_up: float, fov_down: float, mean, std) -> dict:
+    """How a scan fits a projection and an input normalisation (JSON-able).
+
+    Points above `fov_up` or below `fov_down` are clamped into the top and bottom rows
+    (as LaserScan does), where they pile onto a few pixels the network never saw filled
+    that way: `clamped` counts them. `mean` / `std` [5] are the normalisation of the
+    channels x, y, z, depth, intensity (`datasets.normalization`); the intensity's 99th
+    percentile is given in its standard deviations (`intensity_z`), the median range
+    against the mean depth (`range_ratio`).
+    """
+    pts = np.asarray(points, np.float32)
+    n = int(pts.shape[0])
+    xyz, intensity = pts[:, :3], pts[:, 3]
+    with np.errstate(invalid="ignore", over="ignore"):
+        depth = np.sqrt(np.einsum("ij,ij->i", xyz, xyz))
+        ok = np.isfinite(depth) & np.isfinite(intensity) & (depth > 0)
+    d, z, it = depth[ok], xyz[ok, 2], intensity[ok]
+    out = {"points": n, "placed": int(ok.sum())}
+    if d.size == 0:
+        return {**out, "clamped": 0, "outside_fraction": 0.0}
+    elev = np.degrees(np.arcsin(np.clip(z / d, -1.0, 1.0)))
+    clamped = int(((elev > fov_up) | (elev < fov_down)).sum())
+    p99 = float(np.percentile(it, 99))
+    return {
+        **out,
+        "elevation_deg": [round(float(elev.min()), 2), round(float(elev.max()), 2)],
+        "clamped": clamped,
+        "outside_fraction": clamped / d.size,
+        "intensity_p99": p99,
+        "intensity_z": (p99 - float(mean[4])) / float(std[4]),
+        "range_ratio": float(np.median(d)) / float(mean[3]),
+    }
+
+
+def fit_problems(fit: dict, fov_up: float, fov_down: float) -> list[str]:
+    """What does not fit in a `sensor_fit` result, each with the keys to change."""
+    out = []
+    if fit.get("outside_fraction", 0.0) > FIT_MAX_OUTSIDE_FOV:
+        lo, hi = fit["elevation_deg"]
+        out.append(
+            f"{fit['outside_fraction']:.1%} of its points ({fit['clamped']} of {fit['placed']}) "
+            f"lie outside the vertical field of view {fov_down:g} to {fov_up:g} degrees (the "
+            f"scan spans {lo:g} to {hi:g}) and are clamped into the edge rows: set "
+            "--config.data.sensor (a preset) or --config.data.fov_up / fov_down"
+        )
+    if abs(fit.get("intensity_z", 0.0)) > FIT_MAX_INTENSITY_Z:
+        out.append(
+            f"its intensity (99th percentile {fit['intensity_p99']:.3g}) is "
+            f"{fit['intensity_z']:.0f} standard deviations from the normalisation's: scale "
+            "it to the trained range (KITTI remission 0-1) or set --config.data.sensor"
+        )
+    ratio = fit.get("range_ratio", 1.0)
+    if not 1 / FIT_RANGE_RATIO <= ratio <= FIT_RANGE_RATIO:
+        out.append(
+            f"its median range is {ratio:.2g}x the normalisation's mean depth: are the "
+            "coordinates in metres?"
+        )
+    return out

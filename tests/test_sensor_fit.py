@@ -1,0 +1,117 @@
+"""Scans that do not fit the model's projection (another sensor's), sensor presets, the
+sensor estimate, and bad point files: predict, eval and the notebook say so instead of
+labelling silently (data/projection.py sensor_fit, data/sensors.py, data/point_files.py)."""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import ml_collections
+import numpy as np
+import pytest
+
+from rangeformer_jax import config as config_lib
+from rangeformer_jax import evaluation, inference
+from rangeformer_jax.data import point_files, sensors
+from rangeformer_jax.data import semantic_kitti as sk
+
+pytestmark = pytest.mark.xdist_group("trained_run")  # reads the session's trained run
+
+
+def _copy(cfg, **inference_options):
+    c = ml_collections.ConfigDict(cfg.to_dict())
+    c.inference.update(inference_options)
+    return c
+
+
+def test_kitti_projection_on_a_nuscenes_scan_warns_once_with_its_numbers(
+    trained_run, nuscenes_scan_path, tmp_path, caplog
+):
+    """The trained run projects as SemanticKITTI does (+3 to -25 degrees); the nuScenes
+    scan spans -58.7 to +10.9: 26.3% of its points would be clamped into the edge rows."""
+    cfg, workdir, _ = trained_run
+    src = tmp_path / "scans"
+    src.mkdir()
+    for name in ("a", "b"):
+        (src / f"{name}.pcd.bin").write_bytes(nuscenes_scan_path.read_bytes())
+    with caplog.at_level(logging.WARNING, logger="rangeformer_jax"):
+        failures = inference.predict_files(cfg, workdir, str(src), tmp_path / "out")
+    assert failures == []
+    warned = [r.getMessage() for r in caplog.records if "does not fit" in r.getMessage()]
+    assert len(warned) == 1, warned  # once per run, for the first scan
+    assert "a.pcd.bin" in warned[0] and "26.3% of its points (9115 of 34688)" in warned[0]
+    assert "--config.data.sensor" in warned[0]
+    fit = json.loads((tmp_path / "out" / "settings.json").read_text())["fit"]
+    assert set(fit) == {"a", "b"} and fit["a"]["clamped"] == 9115
+    assert fit["a"]["elevation_deg"] == pytest.approx([-58.69, 10.87], abs=0.01)
+    # strict: stop at the first such scan, naming it; nothing is labelled silently
+    with pytest.raises(inference.SensorFitError, match=r"a\.pcd\.bin does not fit.*26\.3%"):
+        inference.predict_files(
+            _copy(cfg, fit_check="strict"), workdir, str(src), tmp_path / "strict"
+        )
+    # the notebook's Predictor measures the same and warns in its turn
+    predictor = inference.Predictor.from_workdir(workdir)
+    points = point_files.read_point_file(nuscenes_scan_path)
+    res = predictor.predict(points)
+    assert res.fit["clamped"] == 9115 and predictor.fit_warned
+    assert predictor.predict(points, fit_check="off").fit is None
+
+
+def test_a_sensor_preset_sets_the_projection(trained_run, nuscenes_scan_path):
+    cfg, workdir, _ = trained_run
+    c = ml_collections.ConfigDict(cfg.to_dict())
+    c.data.sensor = "hdl32e"
+    resolved = inference.resolve_config(c, workdir)
+    assert (resolved.data.fov_up, resolved.data.fov_down) == (10.67, -30.67)
+    predictor = inference.Predictor.from_workdir(workdir, config=resolved)
+    res = predictor.predict(point_files.read_point_file(nuscenes_scan_path))
+    # only the points near the vehicle (below -30.67 degrees) remain outside
+    assert 0 < res.fit["outside_fraction"] < 0.1
+    c.data.sensor = "hdl65"
+    with pytest.raises(config_lib.ConfigError, match="data.sensor='hdl65': choose from"):
+        config_lib.validate_config(c, 1)
+    # a preset's intensity scale divides .bin / .npy intensities, not nuScenes' own
+    assert sensors.intensity_scale({"sensor": "vlp16"}, None) == 255.0
+
+
+def test_eval_records_each_scans_fit(trained_run):
+    cfg, workdir, _ = trained_run
+    result = evaluation.evaluate_workdir(cfg, workdir, max_scans=1)
+    (fit,) = result["fit"].values()
+    assert fit["clamped"] == 0 and fit["problems"] == []  # the synthetic scans fit
+
+
+def test_estimate_reads_the_field_of_view_and_beams(kitti_root, nuscenes_scan_path):
+    files = point_files.expand_inputs(str(kitti_root / "sequences" / "00" / "velodyne"))
+    kitti = sensors.estimate((point_files.read_point_file(f), None) for f in files)
+    assert kitti["beams"] == 64 and kitti["beams_from"] == "azimuth turns in file order"
+    assert kitti["fov_up"] == pytest.approx(3.2, abs=0.3)
+    assert kitti["fov_down"] == pytest.approx(-24.3, abs=0.5)
+    f = nuscenes_scan_path
+    nu = sensors.estimate([(point_files.read_point_file(f), point_files.read_ring(f))])
+    assert nu["beams"] == 32 and nu["beams_from"] == "ring ids"
+    assert nu["fov_up"] == pytest.approx(10.8, abs=0.3)
+
+
+def test_bad_point_files_are_named_and_skipped(
+    trained_run, synthetic_root, nuscenes_scan_path, tmp_path
+):
+    cfg, workdir, _ = trained_run
+    scan = sk.read_scan(synthetic_root / "sequences" / "01" / "velodyne" / "000000.bin")
+    src = tmp_path / "scans"
+    src.mkdir()
+    scan.tofile(src / "good.bin")
+    nan = scan.copy()
+    nan[5, 0], nan[9, 2] = np.nan, np.inf
+    nan.tofile(src / "nan.bin")
+    (src / "empty.bin").write_bytes(b"")
+    (src / "sweep.bin").write_bytes(nuscenes_scan_path.read_bytes())  # 5 columns, named .bin
+    failures = inference.predict_files(cfg, workdir, str(src), tmp_path / "out")
+    by_name = {f.split(":")[0].rsplit("/", 1)[-1]: f for f in failures}
+    assert set(by_name) == {"nan.bin", "empty.bin", "sweep.bin"}, failures
+    assert "2 of" in by_name["nan.bin"] and "NaN / inf" in by_name["nan.bin"]
+    assert "empty (0 points)" in by_name["empty.bin"]
+    assert "holds 5 columns per point" in by_name["sweep.bin"]
+    assert (tmp_path / "out" / "good.label").exists()
+    assert not (tmp_path / "out" / "nan.label").exists()
