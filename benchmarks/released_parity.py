@@ -222,9 +222,11 @@ def released_config(network: str, kitti_root):
     return c
 
 
-def run_ours(network: str, checkpoint_file, kitti_root, workdir, knn_rule: str = "peer"):
+def run_ours(
+    network: str, checkpoint_file, kitti_root, workdir, knn_rule: str = "peer", evaluate=True
+):
     """Import (once per workdir), predict and eval as launch.py's modes do: (labels as
-    run_cenet_user's, eval result)."""
+    run_cenet_user's, eval result or None)."""
     workdir = pathlib.Path(workdir)
     config = released_config(network, kitti_root)
     out = workdir / f"predict_{knn_rule}"
@@ -232,7 +234,9 @@ def run_ours(network: str, checkpoint_file, kitti_root, workdir, knn_rule: str =
         if not (workdir / "config.json").is_file():
             released.import_checkpoint(config, checkpoint_file, workdir)
         failures = inference.predict_workdir(config, workdir, out, knn_rule=knn_rule)
-        result = evaluation.evaluate_workdir(config, workdir, knn_rule=knn_rule)
+        result = (
+            evaluation.evaluate_workdir(config, workdir, knn_rule=knn_rule) if evaluate else None
+        )
     assert not failures, failures
     return _read_labels(out), result
 
@@ -245,7 +249,9 @@ def agreement(ours: dict, theirs: dict) -> dict:
     return {"scans": len(theirs), "points": n, "differ": diff, "fraction": diff / max(n, 1)}
 
 
-def compare(network: str, kitti_root, tmp: pathlib.Path, rules=("peer", "ours"), as_is=True):
+def compare(
+    network: str, kitti_root, tmp: pathlib.Path, rules=("peer", "ours"), as_is=True, evaluate=True
+):
     """{(rule, side): agreement, with our eval's point mIoU}, where side is "fixed" (CENet's
     user.py with the first point's mask fixed: `_laserscan`) or "as is"; "theirs_point_miou":
     the fixed side's labels scored by our metric."""
@@ -256,9 +262,10 @@ def compare(network: str, kitti_root, tmp: pathlib.Path, rules=("peer", "ours"),
     fixed = sides["fixed"]
     rows = {"theirs_point_miou": peer_miou(fixed, kitti_root)}
     for rule in rules:
-        ours, result = run_ours(network, ckpt, kitti_root, tmp / "workdir", rule)
+        ours, result = run_ours(network, ckpt, kitti_root, tmp / "workdir", rule, evaluate)
+        miou = result["point_miou"] if result else None
         for side, theirs in sides.items():
-            rows[rule, side] = {**agreement(ours, theirs), "point_miou": result["point_miou"]}
+            rows[rule, side] = {**agreement(ours, theirs), "point_miou": miou}
     return rows
 
 

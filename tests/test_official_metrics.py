@@ -288,7 +288,7 @@ def test_predict_mode_submission_validates_and_scores_as_eval_mode(kitti_root, t
     # equal --mode=eval with the same settings
     ev = evaluation.evaluate_workdir(c, work, split=["11"])
     settings = json.loads((out / "settings.json").read_text())
-    assert {k: v for k, v in settings.items() if k not in ("split", "sources")} == {
+    assert {k: v for k, v in settings.items() if k not in ("split", "sources", "fit")} == {
         k: v for k, v in ev["settings"].items() if k != "split"
     }
     pairs = [

@@ -18,7 +18,8 @@ from rangeformer_jax import pretrained, train
 from rangeformer_jax.models import convert
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.parity
+# One worker builds the trainer file (module fixture) for all of them.
+pytestmark = [pytest.mark.parity, pytest.mark.xdist_group("pretrained")]
 
 
 @pytest.fixture(scope="module")

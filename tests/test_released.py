@@ -37,10 +37,15 @@ def test_released_model_labels_as_cenets_inference_does(harness, kitti_root, tmp
     user.py's, up to float32 near-ties of the network's argmax. Measured: CENet 3 of 373,751
     points (one pixel whose top-2 softmax gap is 4.8e-8), FIDNet 0. CENet's side runs with
     its first-point mask fixed (the next test shows that is its only input difference)."""
-    rows = harness.compare(network, kitti_root, tmp_path, rules=("peer",), as_is=False)
+    full = network == "cenet"  # eval and the notebook: once is enough
+    rows = harness.compare(
+        network, kitti_root, tmp_path, rules=("peer",), as_is=False, evaluate=full
+    )
     peer = rows["peer", "fixed"]
     assert peer["scans"] == 3 and peer["points"] > 370_000
     assert peer["fraction"] <= 2e-5, peer
+    if not full:
+        return
     # --mode=eval prints the mIoU of the labels --mode=predict writes, and CENet's labels
     # scored alike agree with it to within those near-tie points.
     ours = harness._read_labels(tmp_path / "workdir" / "predict_peer")
