@@ -150,7 +150,7 @@ def dice_loss_from_probs(
 
 
 def lovasz_softmax_from_probs(
-    probs: jax.Array, labels: jax.Array, ignore_id: int = IGNORE_ID
+    probs: jax.Array, labels: jax.Array, ignore_id: int = IGNORE_ID, class_sharding=None
 ) -> jax.Array:
     """Lovász-softmax (Berman et al. 2018), batch-flattened, classes present only.
 
@@ -160,7 +160,9 @@ def lovasz_softmax_from_probs(
     J = 1 − I/U, discrete differences). Mean over classes with g > 0; 0 if none.
 
     Fixed shapes: every class sorts all B·H·W pixels, ignored ones last (their weight is
-    exactly 0: J is already 1 there). probs [B,H,W,C], labels [B,H,W].
+    exactly 0: J is already 1 there). probs [B,H,W,C], labels [B,H,W]; `class_sharding`
+    (a NamedSharding splitting axis 0 over the mesh, or None) gives each device all
+    pixels of some classes to sort.
 
     One key per pixel: e ∈ [0, 1] is non-negative, so its float32 bits order as the
     float does; shifted left by 2 they leave room for the pixel's code (ignored /
@@ -180,6 +182,15 @@ def lovasz_softmax_from_probs(
     lab = labels.reshape(n)
     valid = _valid(lab, ignore_id)[None, :]
     fg = (lab[None, :] == jnp.asarray(classes)[:, None]) & valid  # [K, N]
+    if class_sharding is not None:
+        # Under a batch-sharded jit XLA would partition the sort along the sharded pixel
+        # axis into a distributed sort, far slower than each device sorting all pixels of
+        # its own classes (8 CPU devices, 8x16x64, loss and gradient: 1.6 s against 20 ms;
+        # one device 16 ms).
+        p = jax.lax.with_sharding_constraint(p, class_sharding)
+        fg = jax.lax.with_sharding_constraint(fg, class_sharding)
+        whole = jax.sharding.NamedSharding(class_sharding.mesh, jax.sharding.PartitionSpec())
+        valid = jax.lax.with_sharding_constraint(valid, whole)
     errors = jnp.abs(fg.astype(dtype) - p)
     # Ascending order of key = descending error, foreground before background at equal
     # error, ignored (key 2^32 − 1, above any valid key) last.
@@ -335,10 +346,12 @@ def head_losses(
     labels: jax.Array,
     loss_config: Mapping[str, Any] | None = None,
     class_weights: np.ndarray | None = None,
+    class_sharding=None,
 ) -> dict[str, jax.Array]:
     """Unweighted ce / dice / lovasz / boundary of one head (terms with weight 0 skipped).
 
-    logits [B,H,W,C], labels [B,H,W]; class_weights [C] or None (already resolved).
+    logits [B,H,W,C], labels [B,H,W]; class_weights [C] or None (already resolved);
+    `class_sharding` as in `lovasz_softmax_from_probs`.
     """
     cfg = _resolve_config(loss_config)
     ignore_id = cfg["ignore_id"]
@@ -350,7 +363,7 @@ def head_losses(
     if cfg["dice_weight"]:
         out["dice"] = dice_loss_from_probs(probs, labels, cfg["dice_smooth"], ignore_id)
     if cfg["lovasz_weight"]:
-        out["lovasz"] = lovasz_softmax_from_probs(probs, labels, ignore_id)
+        out["lovasz"] = lovasz_softmax_from_probs(probs, labels, ignore_id, class_sharding)
     if cfg["boundary_weight"]:
         theta0 = cfg["boundary_theta0"]
         out["boundary"] = (
@@ -365,6 +378,7 @@ def segmentation_loss(
     outputs: Mapping[str, Any],
     labels: jax.Array,
     loss_config: Mapping[str, Any] | None = None,
+    class_sharding=None,
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Weighted sum of CE, dice, Lovász and boundary over the main and auxiliary heads.
 
@@ -373,7 +387,8 @@ def segmentation_loss(
     Returns (total, terms) where terms holds "<head>/<term>" (unweighted, head in
     main, aux1..aux{n}), "<head>/total" (weighted by term weights) and "total"
     (Σ head_weight·head total). Any number of auxiliary heads: ``head_weights`` needs at
-    least 1 + their number entries (extra entries are unused).
+    least 1 + their number entries (extra entries are unused). `class_sharding`: as in
+    `lovasz_softmax_from_probs`.
     """
     cfg = _resolve_config(loss_config)
     if "logits" not in outputs:
@@ -405,7 +420,7 @@ def segmentation_loss(
     for i, (name, logits, hw) in enumerate(zip(names, heads, head_weights, strict=False)):
         if not hw:
             continue
-        per = head_losses(logits, labels, aux_cfg if i else cfg, class_weights)
+        per = head_losses(logits, labels, aux_cfg if i else cfg, class_weights, class_sharding)
         head_total = sum((term_weights[k] * v for k, v in per.items()), jnp.zeros((), jnp.float32))
         terms.update({f"{name}/{k}": v for k, v in per.items()})
         terms[f"{name}/total"] = head_total

@@ -254,8 +254,8 @@ def make_optimizer(
 # ----------------------------------------------------------------------------- step
 
 
-def compute_loss(outputs, batch, loss_config, panoptic: bool):
-    total, terms = losses.segmentation_loss(outputs, batch["label"], loss_config)
+def compute_loss(outputs, batch, loss_config, panoptic: bool, class_sharding=None):
+    total, terms = losses.segmentation_loss(outputs, batch["label"], loss_config, class_sharding)
     if panoptic:
         p_total, p_terms = losses.panoptic_loss(
             outputs, batch["heatmap"], batch["offset"], batch["thing_mask"], loss_config
@@ -274,6 +274,7 @@ def train_step(
     loss_config,
     panoptic: bool = False,
     axis_name: str | None = None,
+    class_sharding=None,
 ) -> tuple[TrainState, dict[str, jax.Array]]:
     """One optimisation step on a batch {range_image [B,H,W,6], label [B,H,W], ...}.
 
@@ -281,7 +282,8 @@ def train_step(
     `axis_name` (pmap / shard_map), each device holds a slice of the batch: the model
     outputs and targets are all-gathered so that the loss is the global-batch loss, and
     gradients are averaged over the axis (BatchNorm averages its statistics itself when
-    the model was built with the same `axis_name`).
+    the model was built with the same `axis_name`). `class_sharding`: the loss's per-class
+    arrays split over the mesh by class (`losses.lovasz_softmax_from_probs`).
     """
     step_rng = jax.random.fold_in(state.rng, state.step)
     if axis_name is not None:
@@ -300,7 +302,7 @@ def train_step(
             gather = functools.partial(jax.lax.all_gather, axis_name=axis_name, tiled=True)
             outputs = jax.tree.map(gather, outputs)
             targets = jax.tree.map(gather, targets)
-        total, terms = compute_loss(outputs, targets, loss_config, panoptic)
+        total, terms = compute_loss(outputs, targets, loss_config, panoptic, class_sharding)
         return total, (terms, updates)
 
     (loss, (terms, updates)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -331,6 +333,7 @@ def make_train_step(config, model, tx, mesh: Mesh, state_shardings):
         tx=tx,
         loss_config=config.loss,
         panoptic=bool(config.model.panoptic),
+        class_sharding=NamedSharding(mesh, PartitionSpec(DATA_AXIS)) if mesh.size > 1 else None,
     )
     return jax.jit(
         step,
