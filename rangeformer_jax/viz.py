@@ -52,10 +52,26 @@ def add_legend(fig: Figure, label_set: labels_lib.LabelSet, ids, ncol: int = 8) 
               label=label_set.class_names[i])
         for i in ids
     ]  # fmt: skip
-    ncol = min(ncol, len(ids))
-    rows = -(-len(ids) // ncol)
-    fig.legend(handles=handles, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
-    return min(0.5, (0.25 * rows + 0.1) / fig.get_figheight())
+    # As many columns as fit the figure's width (class names differ in length): a legend
+    # wider than the figure is cut off at both edges.
+    renderer = _renderer(fig)
+    for n in range(min(ncol, len(ids)), 0, -1):
+        legend = fig.legend(handles=handles, loc="lower center", ncol=n, fontsize=8,
+                            frameon=False)  # fmt: skip
+        box = legend.get_window_extent(renderer)
+        if box.width <= 0.98 * fig.bbox.width or n == 1:
+            break
+        legend.remove()
+    return min(0.6, (box.height + 4.0) / fig.bbox.height)
+
+
+def _renderer(fig: Figure):
+    """The renderer that measures `fig`'s artists (an Agg canvas if it has none)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    if not isinstance(fig.canvas, FigureCanvasAgg):
+        FigureCanvasAgg(fig)
+    return fig.canvas.get_renderer()
 
 
 def _depth_rgb(depth: np.ndarray, max_depth: float = 80.0) -> np.ndarray:
@@ -103,7 +119,9 @@ def range_image_figure(
     # A 64-row scan is 32 times wider than tall: rows are drawn at least 1.2 inches high
     # (pixels stretched vertically), so that classes stay readable at 64x2048.
     row_in = max(width_in * h / w, 1.2) + 0.35
-    legend_in = 0.3 * -(-len(present_classes(label_set, pred, gt)) // 8) + 0.2
+    # about 1.15 inches per legend column at fontsize 8 (the longest class names)
+    ncol = max(1, min(8, int(width_in / 1.15)))
+    legend_in = 0.3 * -(-len(present_classes(label_set, pred, gt)) // ncol) + 0.2
     fig = Figure(figsize=(width_in, len(rows) * row_in + legend_in + 0.3), dpi=100)
     for i, (name, img) in enumerate(rows):
         ax = fig.add_subplot(len(rows), 1, i + 1)
@@ -113,7 +131,7 @@ def range_image_figure(
         ax.set_axis_off()
     if title:
         fig.suptitle(title, fontsize=10)
-    bottom = add_legend(fig, label_set, present_classes(label_set, pred, gt))
+    bottom = add_legend(fig, label_set, present_classes(label_set, pred, gt), ncol=ncol)
     fig.tight_layout(rect=(0, bottom, 1, 1))
     return fig
 

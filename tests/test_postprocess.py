@@ -421,3 +421,30 @@ def test_viz_writes_png(kitti_scans, tmp_path):
     assert (np.abs(bev - road).sum(-1) == 0).sum() > 1000
     with pytest.raises(ValueError, match="png"):
         viz.save_png(viz.bev_figure(points, sem, L.SEMANTIC_KITTI), tmp_path / "x.jpg")
+
+
+@pytest.mark.parametrize("width", [512, 2048])
+def test_every_legend_lies_inside_its_figure(width):
+    """All 19 classes present (the longest legend): each legend's drawn box is inside the
+    figure, at the notebook's 64x512 as at the full 64x2048."""
+    from rangeformer_jax import viz
+
+    rng = np.random.default_rng(0)
+    classes = np.arange(1, L.SEMANTIC_KITTI.num_classes)
+    pred = rng.choice(classes, (64, width)).astype(np.int32)
+    depth = rng.uniform(1, 50, (64, width)).astype(np.float32)
+    pts = rng.normal(0, 10, (5000, 4)).astype(np.float32)
+    figures = [
+        viz.range_image_figure(depth, pred, pred, L.SEMANTIC_KITTI),
+        viz.bev_figure(pts, rng.choice(classes, 5000), L.SEMANTIC_KITTI, extent=40.0),
+    ]
+    for fig in figures:
+        renderer = viz._renderer(fig)
+        fig.draw(renderer)
+        (legend,) = fig.legends
+        box, page = legend.get_window_extent(renderer), fig.bbox
+        assert len(legend.get_texts()) == len(classes)
+        assert page.x0 <= box.x0 and box.x1 <= page.x1, (box, page)
+        assert page.y0 <= box.y0 and box.y1 <= page.y1, (box, page)
+        for ax in fig.axes:  # the legend does not cover the pictures
+            assert ax.get_window_extent(renderer).y0 >= box.y1 - 1.0
