@@ -31,7 +31,9 @@ def harness():
     torch.set_num_threads(threads)
 
 
-@pytest.mark.parametrize("network", ["cenet", "fidnet"])
+# FIDNet (0 of 373,751 points differ) is run by benchmarks/released_parity.py: its path
+# is CENet's but for the network, whose conversion tests/test_peers.py checks.
+@pytest.mark.parametrize("network", ["cenet"])
 def test_released_model_labels_as_cenets_inference_does(harness, kitti_root, tmp_path, network):
     """With `knn_rule="peer"` (the imported workdir's) every point's label equals CENet's
     user.py's, up to float32 near-ties of the network's argmax. Measured: CENet 3 of 373,751
