@@ -31,7 +31,6 @@ import argparse
 import contextlib
 import io
 import pathlib
-import sys
 import tempfile
 import types
 
@@ -146,27 +145,16 @@ def _cenet_user_class(first_point_fix: bool = False):
         import torchvision  # noqa: F401
     except ImportError:
         served["torchvision"] = m("torchvision")
-    saved = {}
-
-    def serve(name, module):
-        saved.setdefault(name, sys.modules.get(name))
-        sys.modules[name] = module
-
-    try:
+    with training_parity.served_modules() as serve:
         for name, module in served.items():
             serve(name, module)
+        # in import order: parser.py imports common.laserscan as it loads
         serve("postproc.KNN", load("KNN.py", "_peer_knn"))
         serve("common.laserscan", _laserscan(first_point_fix))
         serve("dataset.kitti.parser", load("parser.py", "_peer_parser"))
         serve("modules.network.ResNet", load("ResNet.py", "_peer_resnet"))
         serve("modules.network.Fid", load("Fid.py", "_peer_fid"))
         yield load("user.py", "_peer_user").User
-    finally:
-        for name, module in saved.items():
-            if module is None:
-                sys.modules.pop(name, None)
-            else:
-                sys.modules[name] = module
 
 
 def _laserscan(first_point_fix: bool):

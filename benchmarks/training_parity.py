@@ -169,11 +169,25 @@ def _cenet_trainer_class(boundary_module):
         "modules.network.Fid": "Fid.py",
     }.items():
         served[name] = load_reference(file, f"_peer_{name.replace('.', '_')}")
-    saved = {name: sys.modules.get(name) for name in served}
-    sys.modules.update(served)
-    try:
+    with served_modules() as serve:
+        for name, module in served.items():
+            serve(name, module)
         assert torch.utils is not None
         yield load_reference("trainer.py", "_peer_trainer").Trainer
+
+
+@contextlib.contextmanager
+def served_modules():
+    """`serve(name, module)`: `module` is what `import name` gives until the context ends,
+    when every name served is restored to what it was (or removed)."""
+    saved: dict[str, types.ModuleType | None] = {}
+
+    def serve(name: str, module: types.ModuleType) -> None:
+        saved.setdefault(name, sys.modules.get(name))
+        sys.modules[name] = module
+
+    try:
+        yield serve
     finally:
         for name, module in saved.items():
             if module is None:

@@ -16,6 +16,7 @@ load instantly; `validate_config` imports the model registry when it runs.
 from __future__ import annotations
 
 import difflib
+import json
 
 import ml_collections
 from ml_collections import config_dict
@@ -123,6 +124,13 @@ def model_config() -> ml_collections.ConfigDict:
     # statistics). Empty: random initialisation. A resumed run ignores it.
     c.init_from = ""
     return c
+
+
+def model_identity(model) -> dict:
+    """A `model` group as plain values, without what does not change the network (where its
+    weights came from): two groups with equal identities build the same model."""
+    d = model.to_dict() if hasattr(model, "to_dict") else dict(model)
+    return {k: v for k, v in json.loads(json.dumps(d)).items() if k != "init_from"}
 
 
 def loss_config() -> ml_collections.ConfigDict:

@@ -480,13 +480,11 @@ def resolve_config(config, workdir) -> ml_collections.ConfigDict:
             merged[group] = config[group].to_dict()
     d = merged["data"]
     _resolve_root(d, trained.data)
-    if d.get("sensor"):
-        sensor = sensors.get(d["sensor"])
-        d["fov_up"], d["fov_down"] = sensor.fov_up, sensor.fov_down
+    sensors.apply(d)
     cli_model = config.model.to_dict() if "model" in config else None
-    # Where a run's weights came from (model.init_from) does not change the model.
-    shape_of = lambda m: {k: v for k, v in json.loads(json.dumps(m)).items() if k != "init_from"}
-    if cli_model is not None and shape_of(cli_model) != shape_of(trained.model.to_dict()):
+    if cli_model is not None and (
+        config_lib.model_identity(cli_model) != config_lib.model_identity(trained.model)
+    ):
         log.warning(
             "the model config given differs from %s/config.json; using the workdir's model "
             "(the checkpoint's): %s", workdir, trained.model.to_dict(),

@@ -233,25 +233,16 @@ def knn(
 def _knn_vote_peer(depth, pred, pd, pv, pu, k, window, sigma, cutoff, num_classes):
     """KNN.py's vote for every given point (module docstring, `rule="peer"`)."""
     r = window // 2
-    h, w = depth.shape
-    wp = w + 2 * r
-    # Inside the image an empty pixel is "infinitely far"; the padding is range 0 (F.unfold
-    # pads with zeros, and only negative ranges are made infinite).
-    dpad = np.zeros((h + 2 * r, wp), np.float32)
-    dpad[r : r + h, r : r + w] = np.where(depth > 0, depth, np.inf)
-    lpad = np.zeros((h + 2 * r, wp), np.int32)
-    lpad[r : r + h, r : r + w] = pred
-    dy, dx = np.divmod(np.arange(window * window), window)  # F.unfold's row-major order
-    idx = ((dy - r) * wp + (dx - r))[:, None] + ((pv.astype(np.int64) + r) * wp + pu + r)
-    nd, nl = np.take(dpad.reshape(-1), idx), np.take(lpad.reshape(-1), idx)
-    centre = (window * window) // 2
-    nd[centre] = pd  # the point's own range at the centre: distance 0
     wy, wx = _window(window)
-    weights = np.empty((window * window, 1), np.float32)
-    weights[(wy + r) * window + wx + r, 0] = inverted_gaussian(window, sigma)
-    with np.errstate(invalid="ignore"):
-        dist = np.abs(nd - pd[None, :]) * weights
-    dist[np.isnan(dist)] = np.inf  # inf - inf does not occur (point ranges are finite)
+    row_major = np.argsort((wy + r) * window + wx + r)  # F.unfold's window order
+    # Inside the image an empty pixel is "infinitely far"; past its edges the window reads
+    # `_gather_windows`' padding, range 0 and label 0, as F.unfold's zero padding (only
+    # negative ranges are made infinite).
+    nd, nl = _gather_windows(np.where(depth > 0, depth, np.inf), pred, pv, pu, window)
+    nd, nl = nd[row_major], nl[row_major].astype(np.int32)
+    nd[(window * window) // 2] = pd  # the point's own range at the centre: distance 0
+    weights = inverted_gaussian(window, sigma)[row_major, None]
+    dist = np.abs(nd - pd[None, :]) * weights
     order = np.argsort(dist, axis=0, kind="stable")[:k]
     cols = np.arange(pd.shape[0])
     lab = nl[order, cols]

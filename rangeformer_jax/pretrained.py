@@ -30,11 +30,11 @@ from typing import Any
 import numpy as np
 
 from rangeformer_jax import checkpoint
+from rangeformer_jax import config as config_lib
 from rangeformer_jax.models import convert
 
 REPORT_FILE = "init_from.txt"
 _HF_FILES = ("model.safetensors", "pytorch_model.bin")
-_TORCH_SUFFIXES = (".pth", ".pt", ".bin", ".tar", "")
 
 
 class WeightsError(ValueError):
@@ -126,19 +126,25 @@ def is_workdir(path: str | pathlib.Path) -> bool:
     return (p / checkpoint.CONFIG_FILE).is_file() and (p / checkpoint.CHECKPOINT_DIR).is_dir()
 
 
-def load_variables(path, model_config, variables: Mapping) -> tuple[dict, str]:
+def load_variables(
+    path, model_config, variables: Mapping, state_dict: Mapping | None = None,
+    strict: bool = False,
+) -> tuple[dict, str]:  # fmt: skip
     """`variables` ({"params", "batch_stats"}: arrays or their shapes) with every tensor of
     the source at `path` that maps onto the model; returns (new variables as nested numpy
-    dicts, a report: what was matched, skipped, mismatched). Raises WeightsError when the
-    source fits another network (nothing maps, or tensors of the wrong shape)."""
+    dicts, a report: what was matched, skipped, mismatched). `state_dict`: the file's
+    tensors when the caller has read them already. Raises WeightsError when the source fits
+    another network (nothing maps, or tensors of the wrong shape; with `strict`, also keys
+    the network does not have)."""
     path = pathlib.Path(path)
     name = str(model_config.name)
     if is_workdir(path):
         return _from_workdir(path, model_config, variables)
-    state_dict = read_state_dict(path)
+    if state_dict is None:
+        state_dict = read_state_dict(path)
     try:
         if name == "rangeformer":
-            new, report = convert.convert_segformer(state_dict, _materialise(variables))
+            new, report = convert.convert_segformer(state_dict, variables)
         else:
             new, report = convert.convert_peer(state_dict, variables)
     except ValueError as e:
@@ -149,25 +155,17 @@ def load_variables(path, model_config, variables: Mapping) -> tuple[dict, str]:
             f"{path}: {len(report.mismatched)} tensors of another shape than our {name} "
             f"(variant {model_config.variant}?), e.g. {k}: {src} vs ours {ours}"
         )
-    head = f"init_from {path} ({name}, {len(state_dict)} tensors)"
-    return new, head + "\n" + report.summary()
-
-
-def _materialise(variables: Mapping) -> dict:
-    import jax
-
-    return jax.tree.map(
-        lambda v: np.asarray(v) if hasattr(v, "__array__") else np.zeros(v.shape, v.dtype),
-        dict(variables),
-    )
+    summary = f"init_from {path} ({name}, {len(state_dict)} tensors)\n" + report.summary()
+    if strict and report.unexpected:
+        raise WeightsError(f"{path}: keys that are not {name}'s:\n{summary}")
+    return new, summary
 
 
 def _from_workdir(path: pathlib.Path, model_config, variables: Mapping) -> tuple[dict, str]:
     import jax
 
     other = checkpoint.load_config(path)
-    mine = {k: v for k, v in model_config.to_dict().items() if k != "init_from"}
-    theirs = {k: v for k, v in other.model.to_dict().items() if k != "init_from"}
+    mine, theirs = config_lib.model_identity(model_config), config_lib.model_identity(other.model)
     diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
     try:
         loaded, _, step = checkpoint.restore_variables(path, "best", config=other)

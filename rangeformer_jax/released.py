@@ -82,10 +82,10 @@ def import_checkpoint(config, path, workdir) -> dict:
     mesh = train.make_mesh(config)
     tx = train.make_optimizer(config, train.total_steps(config, 1), 1)
     state, shardings = train.create_train_state(config, models.build(config.model), tx, mesh)
-    state = train.init_from(config, state, shardings, workdir)
-    report = (workdir / pretrained.REPORT_FILE).read_text()
-    if "unexpected 0" not in report.splitlines()[1]:
-        raise pretrained.WeightsError(f"{path}: keys that are not {found}'s:\n{report}")
+    # the file's tensors as read above: not read a second time
+    state, report = train.init_from(
+        config, state, shardings, workdir, state_dict=state_dict, strict=True
+    )
     info = {
         "source": str(path.absolute()),
         "network": found,

@@ -465,17 +465,22 @@ def _restore(ckpt, state, shardings, loader) -> tuple[TrainState, bool]:
     return state, True
 
 
-def init_from(config, state: TrainState, shardings, workdir: pathlib.Path) -> TrainState:
-    """`state` with the params and BatchNorm statistics of `model.init_from` (converted:
-    pretrained.py); the report is printed and written to WORKDIR/init_from.txt."""
+def init_from(
+    config, state: TrainState, shardings, workdir: pathlib.Path, **load_options
+) -> tuple[TrainState, str]:
+    """(`state` with the params and BatchNorm statistics of `model.init_from` (converted:
+    pretrained.py), the conversion report); the report is printed and written to
+    WORKDIR/init_from.txt. `load_options` go to `pretrained.load_variables`."""
     current = jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
-    new, report = pretrained.load_variables(config.model.init_from, config.model, current)
+    new, report = pretrained.load_variables(
+        config.model.init_from, config.model, current, **load_options
+    )
     if jax.process_index() == 0:
         print(report, flush=True)
         (workdir / pretrained.REPORT_FILE).write_text(report + "\n")
     params = _place(new["params"], state.params, shardings.params)
     stats = _place(new.get("batch_stats", {}), state.batch_stats, shardings.batch_stats)
-    return state.replace(params=params, batch_stats=stats)
+    return state.replace(params=params, batch_stats=stats), report
 
 
 def _place(tree, like, shardings):
@@ -534,7 +539,7 @@ def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
     )
     state, resumed = _restore(ckpt, state, shardings, loader)
     if config.model.init_from and not resumed:
-        state = init_from(config, state, shardings, workdir)
+        state, _ = init_from(config, state, shardings, workdir)
     step_fn = make_train_step(config, model, tx, mesh, shardings)
     mlog = MetricsLog(workdir, config.train.tensorboard)
     return Run(config, mesh, loader, steps, model, state, shardings, step_fn, ckpt, mlog)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import importlib.util
 import os
 import pathlib
@@ -55,6 +57,24 @@ def cenet_boundary_module():
     from benchmarks import training_parity
 
     return training_parity.boundary_module()
+
+
+@contextlib.contextmanager
+def cenet_code(reference_file: str, harness: str):
+    """The benchmark module `harness` (benchmarks/<harness>.py), which runs CENet's
+    `reference_file` and its imports; skips the test when torch, cv2 or the file is absent.
+    Torch runs one thread meanwhile: two xdist workers share the two cores."""
+    torch = pytest.importorskip("torch", reason="the parity extra (torch) is not installed")
+    pytest.importorskip("cv2", reason="CENet's trainer and boundary loss import cv2")
+    if not (REFERENCE_PEERS / "cenet" / reference_file).is_file():
+        pytest.skip(f"CENet's {reference_file} not found (../shared/reference/peers absent)")
+    module = importlib.import_module(f"benchmarks.{harness}")
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield module
+    finally:
+        torch.set_num_threads(threads)
 
 
 NUSCENES_ROOT = SHARED_DATA / "nuscenes"

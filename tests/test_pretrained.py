@@ -12,7 +12,7 @@ import sys
 import jax
 import numpy as np
 import pytest
-from conftest import REFERENCE_PEERS
+from conftest import cenet_code
 
 from rangeformer_jax import pretrained, train
 from rangeformer_jax.models import convert
@@ -30,12 +30,8 @@ def torch():
 @pytest.fixture(scope="module")
 def trainer_file(torch, tmp_path_factory):
     """A CENet checkpoint as CENet's trainer writes it (numpy scalars in `info`)."""
-    pytest.importorskip("cv2", reason="CENet's trainer imports cv2")
-    if not (REFERENCE_PEERS / "cenet" / "trainer.py").is_file():
-        pytest.skip("CENet's trainer.py not found (../shared/reference/peers absent)")
-    from benchmarks import released_parity
-
-    return released_parity.write_trainer_checkpoint("cenet", tmp_path_factory.mktemp("cenet"))
+    with cenet_code("trainer.py", "released_parity") as harness:
+        yield harness.write_trainer_checkpoint("cenet", tmp_path_factory.mktemp("cenet"))
 
 
 class Payload:
@@ -49,6 +45,13 @@ def _flat(tree):
 
 def _state_variables(state):
     return jax.device_get({"params": state.params, "batch_stats": state.batch_stats})
+
+
+def _assert_starts_from(run, trainer_file):
+    """The run's step-0 params and statistics are the trainer file's tensors, converted."""
+    sd = pretrained.read_state_dict(trainer_file)
+    expected, _ = convert.convert_peer(sd, _state_variables(run.state))
+    _assert_trees_equal(_state_variables(run.state), expected)
 
 
 def _assert_trees_equal(a, b):
@@ -96,9 +99,7 @@ def test_cenet_trainer_file_starts_a_run_and_resume_keeps_the_run(trainer_file, 
     config = _cenet_config(trainer_file, tmp_path)
     run = train.setup(config, tmp_path / "w")
     try:
-        sd = pretrained.read_state_dict(trainer_file)
-        expected, _ = convert.convert_peer(sd, _state_variables(run.state))
-        _assert_trees_equal(_state_variables(run.state), expected)
+        _assert_starts_from(run, trainer_file)
         report = (tmp_path / "w" / pretrained.REPORT_FILE).read_text()
         assert "matched 208" in report and "mismatched 0" in report
         # a step changes the weights; the resumed run continues from them, not the file
@@ -128,9 +129,7 @@ def test_workdir_starts_a_run_with_its_weights_not_its_optimizer(trainer_file, t
     config = _cenet_config(source, tmp_path)
     run = train.setup(config, tmp_path / "w")
     try:
-        sd = pretrained.read_state_dict(trainer_file)
-        expected, _ = convert.convert_peer(sd, _state_variables(run.state))
-        _assert_trees_equal(_state_variables(run.state), expected)
+        _assert_starts_from(run, trainer_file)
         assert int(run.state.step) == 0
         assert "(workdir, step 0)" in (tmp_path / "w" / pretrained.REPORT_FILE).read_text()
     finally:

@@ -10,25 +10,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import REFERENCE_PEERS
+from conftest import cenet_code
 
 pytestmark = pytest.mark.parity
 
 
 @pytest.fixture(scope="module")
 def harness():
-    pytest.importorskip("torch", reason="the parity extra (torch) is not installed")
-    pytest.importorskip("cv2", reason="CENet's trainer imports cv2")
-    if not (REFERENCE_PEERS / "cenet" / "user.py").is_file():
-        pytest.skip("CENet's user.py not found (../shared/reference/peers absent)")
-    import torch
-
-    from benchmarks import released_parity
-
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # two xdist workers share the two cores
-    yield released_parity
-    torch.set_num_threads(threads)
+    with cenet_code("user.py", "released_parity") as module:
+        yield module
 
 
 # FIDNet (0 of 373,751 points differ) is run by benchmarks/released_parity.py: its path

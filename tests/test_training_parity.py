@@ -11,26 +11,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import REFERENCE_PEERS
+from conftest import cenet_code
 
 pytestmark = pytest.mark.parity
 
 
 @pytest.fixture(scope="module")
 def parity():
-    pytest.importorskip("torch", reason="the parity extra (torch) is not installed")
-    pytest.importorskip("cv2", reason="CENet's trainer and boundary loss import cv2")
-    if not (REFERENCE_PEERS / "cenet" / "trainer.py").is_file():
-        pytest.skip("CENet's trainer.py not found (../shared/reference/peers absent)")
-    import torch
-
-    from benchmarks import training_parity
-
-    # two xdist workers share the two cores: one torch thread each (jax's own are per worker)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield training_parity
-    torch.set_num_threads(threads)
+    with cenet_code("trainer.py", "training_parity") as module:
+        yield module
 
 
 @pytest.fixture(scope="module")

@@ -47,8 +47,10 @@ def read_point_file(path: pathlib.Path, intensity_scale: float | None = None) ->
     fields, scale = SCAN_FORMATS[fmt]
     if intensity_scale is not None and fmt != ".pcd.bin":
         scale = float(intensity_scale)
+    raw = None
     if fields is not None:
-        points = semantic_kitti.read_points(path, fields)[:, :4].copy()
+        raw = semantic_kitti.read_points(path, fields)
+        points = raw[:, :4].copy()
     else:
         try:
             points = np.load(path, allow_pickle=False)
@@ -62,8 +64,8 @@ def read_point_file(path: pathlib.Path, intensity_scale: float | None = None) ->
         points = np.asarray(points[:, :4], np.float32).copy()
     if points.shape[0] == 0:
         raise DataError(f"{path}: empty (0 points)")
-    if fields is not None:
-        _check_columns(path, fields)
+    if raw is not None:
+        _check_columns(path, raw.reshape(-1), fields)
     bad = int((~np.isfinite(points).all(axis=1)).sum())
     if bad:
         raise DataError(f"{path}: {bad} of {points.shape[0]} points have NaN / inf values")
@@ -71,11 +73,11 @@ def read_point_file(path: pathlib.Path, intensity_scale: float | None = None) ->
     return points
 
 
-def _check_columns(path: pathlib.Path, fields: int) -> None:
-    """A DataError when a raw float32 file holds another number of columns than its suffix
-    says. KITTI's 4 columns end in a remission in [0, 1]; nuScenes' 5 end in a ring index
-    (a small whole number). Read the wrong way, those columns hold coordinates instead."""
-    raw = np.fromfile(path, np.float32)
+def _check_columns(path: pathlib.Path, raw: np.ndarray, fields: int) -> None:
+    """A DataError when a raw float32 file (`raw`, its values in file order) holds another
+    number of columns than its suffix says. KITTI's 4 columns end in a remission in
+    [0, 1]; nuScenes' 5 end in a ring index (a small whole number). Read the wrong way,
+    those columns hold coordinates instead."""
     looks_5 = raw.size % 5 == 0 and _ring_like(raw.reshape(-1, 5)[:, 4])
     looks_4 = raw.size % 4 == 0 and _remission_like(raw.reshape(-1, 4)[:, 3])
     if fields == 4 and looks_5 and not looks_4:

@@ -60,11 +60,12 @@ def get(name: str) -> Sensor:
 
 
 def apply(data) -> None:
-    """Set `data.fov_up` / `data.fov_down` from `data.sensor` (a preset name; empty: none)."""
+    """Set fov_up / fov_down of a `data` group (a ConfigDict or a dict) from its `sensor`
+    (a preset name; empty: none)."""
     name = data.get("sensor") or ""
     if name:
         s = get(name)
-        data.fov_up, data.fov_down = s.fov_up, s.fov_down
+        data["fov_up"], data["fov_down"] = s.fov_up, s.fov_down
 
 
 def intensity_scale(data, default: float | None) -> float | None:

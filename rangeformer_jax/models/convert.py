@@ -264,6 +264,15 @@ def _flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
     return out
 
 
+def _flat_arrays(variables: Mapping) -> dict[str, np.ndarray]:
+    """`_flatten` of variables given as arrays, or as their shapes (jax.eval_shape of
+    model.init: nothing to compute; the leaves nothing loads are then zeros)."""
+    return {
+        k: np.asarray(v) if hasattr(v, "__array__") else np.zeros(v.shape, v.dtype)
+        for k, v in _flatten(variables).items()
+    }
+
+
 def _unflatten(flat: Mapping[str, Any]) -> dict:
     out: dict = {}
     for path, v in flat.items():
@@ -343,7 +352,7 @@ def convert_segformer(
             state_dict = state_dict[wrapper]
     if "params" not in variables:
         raise ValueError("convert_segformer: variables must contain a 'params' collection")
-    flat = {k: np.asarray(v) for k, v in _flatten(variables).items()}
+    flat = _flat_arrays(variables)
     encoder_only = not any(k.startswith("params/encoder/") for k in flat)
     n_stages = 1 + max(
         (int(m[1]) for k in flat if (m := re.search(r"/norm_(\d+)/scale$", k))), default=-1
@@ -477,11 +486,7 @@ def convert_peer(
     state_dict = _unwrap(state_dict, "convert_peer")
     if "params" not in variables:
         raise ValueError("convert_peer: variables must contain a 'params' collection")
-    # Arrays, or their shapes (jax.eval_shape of model.init: nothing to compute).
-    flat = {
-        k: np.asarray(v) if hasattr(v, "__array__") else np.zeros(v.shape, v.dtype)
-        for k, v in _flatten(variables).items()
-    }
+    flat = _flat_arrays(variables)
     report, written = ConversionReport(), set()
     for key, value in state_dict.items():
         name = _strip_prefixes(key)
