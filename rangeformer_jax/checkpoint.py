@@ -174,7 +174,8 @@ def restore_variables(workdir: str | os.PathLike, step: int | str = "best", conf
     key = jax.random.PRNGKey(0)
     init = functools.partial(models.init_variables, model, shape=shape)
     abstract = jax.eval_shape(init, key, key)
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    # this process's first device: in a run of several processes devices()[0] is process 0's
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     restore_args = jax.tree.map(lambda _: ocp.ArrayRestoreArgs(sharding=device), abstract)
     ckpt = Checkpoints(workdir / CHECKPOINT_DIR, int(config.ckpt.keep), async_save=False)
     try:

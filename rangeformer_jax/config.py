@@ -272,7 +272,17 @@ def ckpt_config() -> ml_collections.ConfigDict:
 def mesh_config() -> ml_collections.ConfigDict:
     c = ml_collections.ConfigDict()
     c.data = -1  # devices on the data axis; -1 = all
-    c.distributed = False  # call jax.distributed.initialize() (multi-host)
+    # Several processes (hosts) as one run: rangeformer_jax/distributed.py. Empty / -1: from
+    # $JAX_COORDINATOR_ADDRESS, $JAX_NUM_PROCESSES, $JAX_PROCESS_ID or the cluster (SLURM,
+    # TPU pods), as jax.distributed.initialize() detects them.
+    c.distributed = False  # call jax.distributed.initialize() in every process
+    c.coordinator_address = ""  # HOST[:PORT] of process 0
+    c.coordinator_port = 8476  # when the address names no port
+    c.num_processes = -1
+    c.process_id = -1
+    c.initialization_timeout_s = 300  # how long the processes wait for each other to start
+    # A process that stops sending heartbeats this long is lost: the others stop, non-zero.
+    c.heartbeat_timeout_s = 100
     return c
 
 

@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from rangeformer_jax import inference, metrics
+from rangeformer_jax import distributed, inference, metrics
 from rangeformer_jax.data import datasets, pipeline
 from rangeformer_jax.data.labels import IGNORE_ID
 
@@ -66,6 +66,24 @@ class _Scores:
         self.pixels = np.zeros((c, c), np.int64)
         self.pq = metrics.PanopticEvaluator.from_labels(label_set) if panoptic else None
         self.pq_scans = 0
+
+    def counts(self) -> dict[str, np.ndarray]:
+        """What `merge` adds: every accumulated count."""
+        out = {"points": self.points, "raw": self.raw, "pixels": self.pixels}
+        if self.pq is not None:
+            out.update(pq_scans=np.int64(self.pq_scans), **self.pq.counts())
+        return out
+
+    def merge(self, counts: dict[str, np.ndarray]) -> None:
+        """Add one scan's `counts()`. Every mode accumulates scan by scan in split order,
+        so that one process and several (each scoring its share) add the same float
+        sums in the same order: the same numbers to the last digit."""
+        self.points += counts["points"]
+        self.raw += counts["raw"]
+        self.pixels += counts["pixels"]
+        if self.pq is not None:
+            self.pq_scans += int(counts["pq_scans"])
+            self.pq.merge(counts)
 
     def add(self, res: inference.Prediction, semantic, instance, raw_ids=None) -> None:
         """One scan: its prediction and ground truth (train ids, instance ids and raw
@@ -111,36 +129,51 @@ def evaluate(
     records = ds.scan_records(data, split, require_labels=False)
     if max_scans > 0:
         records = records[:max_scans]
-    scores = _Scores(ds.label_set, predictor.panoptic)
-    failures: list[str] = []
-    fits: dict[str, dict] = {}
-    n_scans = n_unlabelled = 0
     name = datasets.split_name(data, split)
     cfg = predictor.config if progress else {"train": {"progress_bar": False}}
-    bar = inference.progress(len(records), f"eval {name}", cfg)
-    for rec in records:
+    mine = distributed.shard(records)  # all of them in one process
+    bar = inference.progress(len(mine), f"eval {name}", cfg)
+    found = []  # (scan index, "scored" | "unlabelled" | "failed", what it found)
+    for i, rec in mine:
         bar.update(1)
         try:
             scan = ds.load(rec)
         except (pipeline.DataError, ValueError, OSError) as e:
-            inference.report_failure(failures, rec.scan_path, e)
+            failed: list[str] = []
+            inference.report_failure(failed, rec.scan_path, e)
+            found.append((i, "failed", failed[0]))
             continue
         if scan["semantic"] is None:
-            n_unlabelled += 1
+            found.append((i, "unlabelled", None))
             continue
         res = predictor.predict(
             scan["points"], scan["semantic"], scan["instance"], source=str(rec.scan_path)
         )
-        scores.add(res, scan["semantic"], scan["instance"], scan.get("raw"))
-        if res.fit is not None:
-            fits[ds.scan_name(rec)] = inference.fit_summary(res.fit)
-        if viz_dir is not None and n_scans < max_visualize:
+        one = _Scores(ds.label_set, predictor.panoptic)
+        one.add(res, scan["semantic"], scan["instance"], scan.get("raw"))
+        fit = None if res.fit is None else inference.fit_summary(res.fit)
+        found.append((i, "scored", (one.counts(), ds.scan_name(rec), fit)))
+        if viz_dir is not None and i < max_visualize:
             inference.save_pictures(
                 viz_dir, ds.scan_name(rec), scan["points"], res.labels, scan["semantic"],
                 predictor.config, ds.label_set,
             )  # fmt: skip
-        n_scans += 1
     bar.close()
+    scores = _Scores(ds.label_set, predictor.panoptic)
+    failures: list[str] = []
+    fits: dict[str, dict] = {}
+    n_scans = n_unlabelled = 0
+    for _, kind, what in sorted(sum(distributed.allgather(found), []), key=lambda x: x[0]):
+        if kind == "failed":
+            failures.append(what)
+        elif kind == "unlabelled":
+            n_unlabelled += 1
+        else:
+            counts, scan_name, fit = what
+            scores.merge(counts)
+            if fit is not None:
+                fits[scan_name] = fit
+            n_scans += 1
     if n_scans == 0:
         raise pipeline.DataError(
             f"no labelled scan could be evaluated in split {split!r} "
@@ -208,6 +241,7 @@ def evaluate_workdir(
     Prints the settings (and where each came from: `cli_keys`, the config keys given on the
     command line) and the table and writes WORKDIR/eval/<split>_<postprocess>.{json,
     txt} (pictures under WORKDIR/eval/viz/ with `visualize`). Returns the result."""
+    distributed.initialize_if_asked(config)
     workdir = pathlib.Path(workdir)
     cfg = inference.resolve_config(config, workdir)
     predictor = inference.Predictor.from_workdir(workdir, step, config=cfg, **options)
@@ -220,9 +254,10 @@ def evaluate_workdir(
         max_visualize=int(cfg.eval.get("max_visualize", 4)),
     )  # fmt: skip
     sources = inference.option_sources(cfg, "eval", cli_keys, options)
-    inference.print_settings("eval", result["settings"], sources)
     result["settings_sources"] = sources
-    stem = f"{result['settings']['split']}_{predictor.defaults.postprocess}"
-    write(result, out_dir, stem)
-    print(result["table"])
+    if distributed.is_primary():  # every process has the whole result
+        inference.print_settings("eval", result["settings"], sources)
+        stem = f"{result['settings']['split']}_{predictor.defaults.postprocess}"
+        write(result, out_dir, stem)
+        print(result["table"])
     return result

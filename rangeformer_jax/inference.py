@@ -56,7 +56,7 @@ import jax
 import ml_collections
 import numpy as np
 
-from rangeformer_jax import checkpoint, models
+from rangeformer_jax import checkpoint, distributed, models
 from rangeformer_jax import config as config_lib
 from rangeformer_jax import postprocess as pp
 from rangeformer_jax.data import datasets, pipeline, projection, semantic_kitti, sensors
@@ -543,7 +543,8 @@ def progress(total: int, desc: str, config):
     """A per-scan progress bar (off with train.progress_bar=False)."""
     from tqdm.auto import tqdm
 
-    enabled = bool(config.get("train", {}).get("progress_bar", True))
+    # One bar per run: in several processes, process 0's (its share of the scans).
+    enabled = bool(config.get("train", {}).get("progress_bar", True)) and jax.process_index() == 0
     return tqdm(total=total, desc=desc, unit="scan", dynamic_ncols=True, disable=not enabled)
 
 
@@ -629,31 +630,34 @@ def predict_workdir(
     name = datasets.split_name(cfg.data, split)
     settings = {"split": name, "step": int(predictor.step), **predictor.defaults.settings()}
     sources = option_sources(cfg, "predict", cli_keys, options)
-    print_settings("predict", settings, sources)
-    settings["sources"], settings["fit"] = sources, {}
-    failures: list[str] = []
-    n_vis = 0
-    bar = progress(len(records), f"predict {name}", cfg)
-    for rec in records:
+    if distributed.is_primary():
+        print_settings("predict", settings, sources)
+    settings["sources"] = sources
+    found: list[tuple[int, str | None, dict | None]] = []  # (scan, failure, fit)
+    mine = distributed.shard(records)  # each scan in exactly one process
+    bar = progress(len(mine), f"predict {name}", cfg)
+    for i, rec in mine:
         bar.update(1)
         try:
             pts, sem, inst, fit = _predict_scan(predictor, ds, rec)
         except (pipeline.DataError, ValueError, OSError) as e:
-            report_failure(failures, rec.scan_path, e)
+            found.append((i, _failure(rec.scan_path, e), None))
             continue
-        if fit is not None:
-            settings["fit"][ds.scan_name(rec)] = fit_summary(fit)
+        found.append((i, None, None if fit is None else fit_summary(fit)))
         ds.write_prediction(out, name, rec, sem, inst)
-        if visualize and n_vis < int(ev.max_visualize) and len(pts):
+        if visualize and i < int(ev.max_visualize) and len(pts):
             save_pictures(out / "viz", ds.scan_name(rec), pts, sem, None, cfg, predictor.label_set)
-            n_vis += 1
     bar.close()
-    ds.finish_submission(out, name, predictor.panoptic)
+    names = [ds.scan_name(r) for r in records]
+    failures, settings["fit"] = _gather(found, names)
+    if distributed.is_primary():  # after every process wrote its scans (_gather)
+        ds.finish_submission(out, name, predictor.panoptic)
     return _finish(out, settings, failures, len(records), "scans")
 
 
 def _predict_setup(config, workdir, step, options: dict):
     """(config, eval group, Predictor) of predict mode: TTA votes eval.predict_tta_votes."""
+    distributed.initialize_if_asked(config)
     cfg = resolve_config(config, pathlib.Path(workdir))
     ev = config_lib.eval_config()
     ev.update(dict(cfg.get("eval", {}) or {}))
@@ -670,8 +674,29 @@ def fit_summary(fit: dict) -> dict:
     return {k: fit[k] for k in keys if k in fit}
 
 
+def _failure(path, err: Exception) -> str:
+    failed: list[str] = []
+    report_failure(failed, path, err)
+    return failed[0]
+
+
+def _gather(found: list, names: list[str]) -> tuple[list[str], dict]:
+    """(failures, fit per scan name) of every process's `found` (scan index, failure or
+    None, fit summary or None), in input order."""
+    failures, fits = [], {}
+    for i, failure, fit in sorted(sum(distributed.allgather(found), []), key=lambda x: x[0]):
+        if failure is not None:
+            failures.append(failure)
+        elif fit is not None:
+            fits[names[i]] = fit
+    return failures, fits
+
+
 def _finish(out: pathlib.Path, settings: dict, failures: list, total: int, what: str):
-    """OUT/settings.json, and OUT/failures.txt with a line on stderr when some failed."""
+    """OUT/settings.json, and OUT/failures.txt with a line on stderr when some failed
+    (process 0 writes them for all)."""
+    if not distributed.is_primary():
+        return failures
     out.mkdir(parents=True, exist_ok=True)
     (out / "settings.json").write_text(json.dumps(settings, indent=2) + "\n")
     if failures:
@@ -704,30 +729,33 @@ def predict_files(
     cfg, ev, predictor = _predict_setup(config, workdir, step, options)
     settings = {"input": str(inputs), "step": int(predictor.step), **predictor.defaults.settings()}
     sources = option_sources(cfg, "predict", cli_keys, options)
-    print_settings("predict", settings, sources)
-    settings["sources"], settings["fit"] = sources, {}
-    failures: list[str] = []
-    n_vis = 0
+    if distributed.is_primary():
+        print_settings("predict", settings, sources)
+    settings["sources"] = sources
     stems = [_stem(p) for p in files]
     repeated = {s for s in stems if stems.count(s) > 1}
-    bar = progress(len(files), "predict", cfg)
-    for path, stem in zip(files, stems, strict=True):
+    # Files of the same name in different folders keep their folders apart.
+    names = [
+        str(path.with_name(stem)).strip("/").replace("/", "_") if stem in repeated else stem
+        for path, stem in zip(files, stems, strict=True)
+    ]
+    found: list[tuple[int, str | None, dict | None]] = []  # (file, failure, fit)
+    mine = distributed.shard(files)  # each file in exactly one process
+    bar = progress(len(mine), "predict", cfg)
+    for i, path in mine:
         bar.update(1)
-        # Files of the same name in different folders keep their folders apart.
-        name = str(path.with_name(stem)).strip("/").replace("/", "_") if stem in repeated else stem
         try:
             points = read_point_file(path, sensors.intensity_scale(cfg.data, None))
             res = predictor.predict(points, source=str(path))
         except (pipeline.DataError, ValueError, OSError) as e:
-            report_failure(failures, path, e)
+            found.append((i, _failure(path, e), None))
             continue
-        if res.fit is not None:
-            settings["fit"][name] = fit_summary(res.fit)
+        found.append((i, None, None if res.fit is None else fit_summary(res.fit)))
         semantic_kitti.write_label(
-            out / f"{name}.label", res.labels, res.instance, predictor.label_set
+            out / f"{names[i]}.label", res.labels, res.instance, predictor.label_set
         )
-        if visualize and n_vis < int(ev.max_visualize):
-            save_pictures(out / "viz", name, points, res.labels, None, cfg, predictor.label_set)
-            n_vis += 1
+        if visualize and i < int(ev.max_visualize):
+            save_pictures(out / "viz", names[i], points, res.labels, None, cfg, predictor.label_set)
     bar.close()
+    failures, settings["fit"] = _gather(found, names)
     return _finish(out, settings, failures, len(files), "files")

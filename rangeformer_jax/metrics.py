@@ -255,6 +255,17 @@ class PanopticEvaluator:
         self.iou_sum = np.zeros(c, np.float64)
         self.confusion = np.zeros((c, c), np.int64)
 
+    COUNTS = ("tp", "fp", "fn", "iou_sum", "confusion")
+
+    def counts(self) -> dict[str, np.ndarray]:
+        """The accumulated counts (copies), which `merge` adds to another evaluator's."""
+        return {k: getattr(self, k).copy() for k in self.COUNTS}
+
+    def merge(self, counts: dict[str, np.ndarray]) -> None:
+        """Add `counts()` of an evaluator of the same classes (e.g. one scan's)."""
+        for k in self.COUNTS:
+            setattr(self, k, getattr(self, k) + counts[k])
+
     def _check(self, name: str, a, n: int | None) -> np.ndarray:
         a = np.asarray(a).reshape(-1)
         if n is not None and a.shape[0] != n:

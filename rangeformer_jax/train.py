@@ -37,7 +37,15 @@ import numpy as np
 import optax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from rangeformer_jax import checkpoint, evaluation, inference, losses, models, pretrained
+from rangeformer_jax import (
+    checkpoint,
+    distributed,
+    evaluation,
+    inference,
+    losses,
+    models,
+    pretrained,
+)
 from rangeformer_jax import config as config_lib
 from rangeformer_jax.data import datasets, pipeline, sensors
 
@@ -362,13 +370,13 @@ class MetricsLog:
     def __init__(self, workdir: pathlib.Path, tensorboard: bool):
         self.path = workdir / "metrics.jsonl"
         self.writer = None
-        if tensorboard and jax.process_index() == 0:
+        if tensorboard and distributed.is_primary():
             from tensorboardX import SummaryWriter
 
             self.writer = SummaryWriter(str(workdir / "tensorboard"))
 
     def write(self, step: int, split: str, values: Mapping[str, Any]):
-        if jax.process_index() != 0:
+        if not distributed.is_primary():
             return
         scalars = {
             k: float(v)
@@ -388,21 +396,6 @@ class MetricsLog:
     def close(self):
         if self.writer is not None:
             self.writer.close()
-
-
-def distributed_options(environ=None) -> dict:
-    """Arguments for ``jax.distributed.initialize`` from JAX_NUM_PROCESSES / JAX_PROCESS_ID
-    (jax itself reads JAX_COORDINATOR_ADDRESS and the cluster environments, e.g. SLURM,
-    but not these two); empty when unset, so a cluster environment decides."""
-    environ = os.environ if environ is None else environ
-    out = {}
-    for var, key in (("JAX_NUM_PROCESSES", "num_processes"), ("JAX_PROCESS_ID", "process_id")):
-        if environ.get(var, "") != "":
-            try:
-                out[key] = int(environ[var])
-            except ValueError:
-                raise ConfigError(f"${var}={environ[var]!r}: expected an integer") from None
-    return out
 
 
 # ----------------------------------------------------------------------------- loop
@@ -431,24 +424,31 @@ class Validation:
                 self.model, None, None, self.config, **overrides
             )
         predictor = self._predictors[final]
-        predictor.params, predictor.batch_stats = state.params, state.batch_stats
+        # This process's own copy (the state is replicated over the mesh): each process
+        # scores its share of the scans alone (evaluation.evaluate), on one device.
+        predictor.params = jax.tree.map(_local_copy, state.params)
+        predictor.batch_stats = jax.tree.map(_local_copy, state.batch_stats)
         predictor.step = int(jax.device_get(state.step))
         return evaluation.evaluate(
             predictor, self.config.data, "val", int(self.config.eval.max_scans), progress=False
         )
 
 
+def _local_copy(x: jax.Array) -> jax.Array:
+    # The buffer itself (addressable_data would compile a slice per leaf).
+    return x.addressable_shards[0].data
+
+
 def prepare(config, workdir: pathlib.Path):
     """Checks, multi-host start and data root, in the order that fails fastest: a bad
     config before any data is generated or read."""
-    if config.mesh.distributed:
-        jax.distributed.initialize(**distributed_options())
+    distributed.initialize_if_asked(config)
     config_lib.validate_config(config, mesh_size(config))
     config = ml_collections.ConfigDict(config.to_dict())
     sensors.apply(config.data)
     config.data = datasets.prepare_root(config.data, workdir, jax.process_index())
     mesh = make_mesh(config)
-    if jax.process_index() == 0:
+    if distributed.is_primary():
         (workdir / checkpoint.CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))
     return config, mesh
 
@@ -475,7 +475,7 @@ def init_from(
     new, report = pretrained.load_variables(
         config.model.init_from, config.model, current, **load_options
     )
-    if jax.process_index() == 0:
+    if distributed.is_primary():
         print(report, flush=True)
         (workdir / pretrained.REPORT_FILE).write_text(report + "\n")
     params = _place(new["params"], state.params, shardings.params)
@@ -553,7 +553,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         last_eval = run_steps(run, Validation(run.config, run.model))
     finally:
         run.close()
-    if last_eval and jax.process_index() == 0:
+    if last_eval and distributed.is_primary():
         print(last_eval["table"])
         evaluation.write(last_eval, pathlib.Path(workdir), "final_metrics")
     return last_eval
@@ -670,7 +670,7 @@ def _abstract(x, sharding):
 
 
 def _progress(config, start: int, steps: int):
-    if not config.train.progress_bar or jax.process_index() != 0:
+    if not config.train.progress_bar or not distributed.is_primary():
         return None
     from tqdm.auto import tqdm
 

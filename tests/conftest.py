@@ -170,6 +170,30 @@ def trained_run(synthetic_root, tmp_path_factory):
     return config, workdir, train.train_and_evaluate(config, workdir)
 
 
+def subprocess_env(devices: int = 8) -> dict:
+    """The environment of a test's `launch.py` subprocess: `devices` CPU devices, the
+    suite's XLA flags and compilation cache."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices} {TEST_XLA_FLAGS}"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
+    env["JAX_COMPILATION_CACHE_DIR"] = str(REPO / ".pytest_cache" / "jax_cache")
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
+    return env
+
+
+def steps_done(workdir) -> list[int]:
+    """The complete checkpoints of a workdir."""
+    ckpt = pathlib.Path(workdir) / "checkpoints"
+    return sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit()) if ckpt.exists() else []
+
+
+def in_flight(workdir) -> list[pathlib.Path]:
+    """Orbax's temporary directories of checkpoints being written (renamed when complete)."""
+    ckpt = pathlib.Path(workdir) / "checkpoints"
+    return [p for p in ckpt.iterdir() if "tmp" in p.name] if ckpt.exists() else []
+
+
 # Tests compile the same small programs again and again (each train_and_evaluate builds
 # new jitted functions): a persistent compilation cache turns repeats into cache hits.
 jax.config.update("jax_compilation_cache_dir", str(REPO / ".pytest_cache" / "jax_cache"))

@@ -217,15 +217,31 @@ def test_iterator_state_restore_gives_identical_next_batches(synthetic_root):
     assert not _same(want[:1], [next(fresh)])  # the restored stream is not a restart
 
 
-def test_process_sharding_splits_the_global_batch(synthetic_root):
+def test_processes_read_blocks_of_the_global_batch_and_together_every_scan(synthetic_root):
     d = _config(synthetic_root)
-    one = next(PL.make_train_loader(d, 4, seed=2, process=(0, 1)))
-    p0 = next(PL.make_train_loader(d, 4, seed=2, process=(0, 2)))
-    p1 = next(PL.make_train_loader(d, 4, seed=2, process=(1, 2)))
-    assert p0["label"].shape[0] == 2
-    for k in one:
-        np.testing.assert_array_equal(one[k][0::2], p0[k])
-        np.testing.assert_array_equal(one[k][1::2], p1[k])
+    one = PL.make_train_loader(d, 4, seed=2, process=(0, 1))
+    parts = [PL.make_train_loader(d, 4, seed=2, process=(p, 2)) for p in range(2)]
+    for _ in range(2):  # two global steps
+        whole, halves = next(one), [next(x) for x in parts]
+        assert halves[0]["label"].shape[0] == 2
+        for k in whole:  # concatenated in process order: the one-process batch, in order
+            np.testing.assert_array_equal(np.concatenate([h[k] for h in halves]), whole[k])
+    # Over whole epochs the processes' scans are disjoint and together every scan, once.
+    records = _records(d, "train", True) * 4  # 12 scans: 3 global steps of 4 per epoch
+    tr = PL.TrainTransform(d, records, seed=0)
+    n = len(records)
+    for count in (2, 4):
+        b = 4 // count
+        for epoch in range(2):
+            seen = []
+            for p in range(count):
+                block = PL._ProcessBlock(tr, b, p, count)
+                local = range(epoch * n // count, (epoch + 1) * n // count)
+                mine = [block.position(i) for i in local]
+                seen.append({tr.scan_at(k) for k in mine})
+                assert {e for _, e in seen[-1]} == {epoch}
+            assert sum(len(x) for x in seen) == n
+            assert set().union(*seen) == {(i, epoch) for i in range(n)}
     with pytest.raises(ValueError, match="multiple of the process count"):
         PL.make_train_loader(d, 3, process=(0, 2))
 

@@ -16,7 +16,7 @@ from conftest import REFERENCE_PEERS, load_reference
 
 from configs import kitti
 from rangeformer_jax import config as config_lib
-from rangeformer_jax import models, train
+from rangeformer_jax import distributed, models, train
 
 
 def small_config():
@@ -346,9 +346,20 @@ def test_config_wrong_type_and_unknown_key():
         c.optim.batch_sise = 8
 
 
-def test_distributed_options_from_the_environment():
-    assert train.distributed_options({}) == {}
+def test_distributed_options_from_the_config_then_the_environment():
+    mesh = config_lib.mesh_config()
+    timeouts = {"initialization_timeout": 300, "heartbeat_timeout_seconds": 100}
+    assert distributed.options(mesh, {}) == timeouts
     env = {"JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "2", "JAX_COORDINATOR_ADDRESS": "h:1"}
-    assert train.distributed_options(env) == {"num_processes": 4, "process_id": 2}
-    with pytest.raises(train.ConfigError, match="JAX_PROCESS_ID='x'"):
-        train.distributed_options({"JAX_PROCESS_ID": "x"})
+    want = {**timeouts, "num_processes": 4, "process_id": 2, "coordinator_address": "h:1"}
+    assert distributed.options(mesh, env) == want
+    mesh.update(coordinator_address="127.0.0.1", process_id=1, heartbeat_timeout_s=7)
+    got = distributed.options(mesh, env)
+    assert got["coordinator_address"] == "127.0.0.1:8476"  # coordinator_port
+    assert (got["process_id"], got["num_processes"], got["heartbeat_timeout_seconds"]) == (1, 4, 7)
+    with pytest.raises(distributed.DistributedError, match="JAX_PROCESS_ID='x'"):
+        distributed.options(config_lib.mesh_config(), {"JAX_PROCESS_ID": "x"})
+    with pytest.raises(distributed.DistributedError, match=r"id 4 of 4 processes"):
+        distributed.options(config_lib.mesh_config(), {**env, "JAX_PROCESS_ID": "4"})
+    with pytest.raises(distributed.DistributedError, match="expected HOST:PORT"):
+        distributed.options(config_lib.mesh_config(), {"JAX_COORDINATOR_ADDRESS": "h:port"})

@@ -273,6 +273,20 @@ class TrainLoader:
             close()
 
 
+class _ProcessBlock:
+    """A process's element i -> the example at global position (i // b) * b * P + p * b
+    + i % b: block p of every global step (b = the per-process batch)."""
+
+    def __init__(self, transform: TrainTransform, per_process: int, index: int, count: int):
+        self.transform, self.b, self.index, self.count = transform, per_process, index, count
+
+    def position(self, i: int) -> int:
+        return (i // self.b) * self.b * self.count + self.index * self.b + i % self.b
+
+    def __call__(self, i: int, _element=None) -> dict:
+        return self.transform(self.position(i))
+
+
 def _process() -> tuple[int, int]:
     import jax
 
@@ -306,8 +320,11 @@ def make_train_dataset(
     """The training stream as a random-access grain.MapDataset of batches.
 
     The global stream position k (an infinite repeat of seeded per-epoch shuffles) maps to
-    scan `perm_epoch[k % n]` with epoch k // n; process p of P takes positions p, p+P, ...
-    so that P consecutive positions form one global step.
+    scan `perm_epoch[k % n]` with epoch k // n. Global step s is positions [s*B, (s+1)*B);
+    process p of P takes its p-th block of B/P, so the P processes' batches, concatenated
+    in process order as the mesh does, are one process's batch in the same order (each
+    example's augmentation and dropout rows alike), and the batched dataset's index is the
+    global step in every process count (the iterator state a checkpoint holds).
 
     Args:
       batch_size: global batch size (all processes); must divide by the process count.
@@ -325,8 +342,10 @@ def make_train_dataset(
     records = datasets.get(data.dataset).scan_records(data, "train", require_labels=True)
     n = len(records)
     # Position k of the infinite stream -> (scan, epoch) inside TrainTransform.scan_at.
-    ds = grain.MapDataset.range(n).repeat(None).map_with_index(TrainTransform(data, records, seed))
-    ds = ds[p_index::p_count].batch(batch_size // p_count, drop_remainder=True)
+    local = batch_size // p_count
+    transform = _ProcessBlock(TrainTransform(data, records, seed), local, p_index, p_count)
+    ds = grain.MapDataset.range(n).repeat(None).map_with_index(transform)
+    ds = ds.batch(local, drop_remainder=True)
     return ds, n, max(1, n // batch_size)
 
 

@@ -7,7 +7,6 @@ same model, data and steps with other checkpoint and validation cadences, which 
 step. (A kill between two checkpoints is the easier case of the same: the in-flight step
 is lost and redone.)"""
 
-import os
 import pathlib
 import signal
 import subprocess
@@ -17,7 +16,7 @@ import time
 import chex
 import jax
 import pytest
-from conftest import TEST_XLA_FLAGS
+from conftest import in_flight, steps_done, subprocess_env
 
 from rangeformer_jax import checkpoint
 
@@ -52,36 +51,15 @@ def _cmd(root, workdir, steps):
     ]
 
 
-def _env():
-    env = dict(os.environ)
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count=8 {TEST_XLA_FLAGS}"
-    env["JAX_PLATFORMS"] = "cpu"
-    env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
-    env["JAX_COMPILATION_CACHE_DIR"] = str(REPO / ".pytest_cache" / "jax_cache")
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
-    return env
-
-
-def _steps_done(workdir):
-    ckpt = workdir / "checkpoints"
-    return sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit()) if ckpt.exists() else []
-
-
-def _in_flight(workdir):
-    """Orbax's temporary directories of checkpoints being written (renamed when complete)."""
-    ckpt = workdir / "checkpoints"
-    return [p for p in ckpt.iterdir() if "tmp" in p.name] if ckpt.exists() else []
-
-
 def _kill_during_checkpoint_write(proc, workdir, deadline):
     """SIGKILL while a checkpoint directory is still a temporary one, after at least one
     checkpoint is complete (so that there is one to resume from); returns the names."""
     while True:
         assert proc.poll() is None, "training ended before a save could be caught in flight"
         assert time.time() < deadline
-        if _in_flight(workdir) and _steps_done(workdir):
+        if in_flight(workdir) and steps_done(workdir):
             proc.send_signal(signal.SIGSTOP)  # freeze first, then look again
-            caught = [p.name for p in _in_flight(workdir)]
+            caught = [p.name for p in in_flight(workdir)]
             if caught:
                 proc.send_signal(signal.SIGKILL)
                 return caught
@@ -90,11 +68,11 @@ def _kill_during_checkpoint_write(proc, workdir, deadline):
 
 
 def _resume_and_compare(synthetic_root, full, killed, steps):
-    last_complete = max(_steps_done(killed))
+    last_complete = max(steps_done(killed))
     out = subprocess.run(
         _cmd(synthetic_root, killed, steps),
         cwd=REPO,
-        env=_env(),
+        env=subprocess_env(),
         capture_output=True,
         text=True,
         timeout=600,
@@ -116,18 +94,18 @@ def test_sigkill_during_a_checkpoint_write_then_resume_equals_uninterrupted(
     proc = subprocess.Popen(
         _cmd(synthetic_root, killed, steps),
         cwd=REPO,
-        env=_env(),
+        env=subprocess_env(),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
     deadline = time.time() + 600
     try:
         caught = _kill_during_checkpoint_write(proc, killed, deadline)
-        assert caught and _in_flight(killed), "the kill did not land inside a write"
+        assert caught and in_flight(killed), "the kill did not land inside a write"
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait(timeout=60)
     assert proc.returncode == -signal.SIGKILL
-    assert max(_steps_done(killed), default=0) < steps  # it really was interrupted
+    assert max(steps_done(killed), default=0) < steps  # it really was interrupted
     _resume_and_compare(synthetic_root, uninterrupted, killed, steps)

@@ -1,0 +1,261 @@
+"""Several `launch.py` processes as one run, each a real subprocess on loopback (gloo
+collectives), 2 CPU devices each, against one process with 4 devices: training, restoring
+checkpoints across process counts, a lost process, evaluation and prediction, and a
+coordinator that cannot start. Every subprocess has a timeout, so nothing can hang.
+
+The one-process reference also runs with `mesh.distributed=True` (one process of one):
+its cross-device sums then go through gloo as the two processes' do, and the two runs are
+the same computation bit for bit. (Without it XLA's in-process all-reduce adds in another
+order; its float rounding reaches the parameters through AdamW, which turns a
+zero-up-to-rounding gradient, e.g. the attention's key bias, into lr-sized steps.)"""
+
+import json
+import pathlib
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+from conftest import in_flight, steps_done, subprocess_env
+
+from rangeformer_jax import checkpoint
+from rangeformer_jax.data import datasets, semantic_kitti
+
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("multiprocess")]
+REPO = pathlib.Path(__file__).resolve().parents[1]
+TIMEOUT_S = 240  # any one subprocess
+HEARTBEAT_S = 5
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _args(root, workdir, mode="train"):
+    return [
+        "launch.py",
+        "--config=configs/demo.py:test",
+        f"--workdir={workdir}",
+        f"--mode={mode}",
+        f"--config.data.root={root}",
+        "--config.data.height=16",
+        "--config.data.width=64",
+        "--config.data.n_max=140000",
+        "--config.optim.batch_size=4",
+        "--config.train.num_steps=4",
+        "--config.train.log_every=1",
+        "--config.train.progress_bar=False",
+        "--config.ckpt.every_steps=2",
+        "--config.eval.every_steps=2",
+        "--config.inference.num_sub=1",
+        "--config.inference.postprocess=knn",
+        "--config.inference.tta_votes=1",
+        f"--config.mesh.heartbeat_timeout_s={HEARTBEAT_S}",
+    ]
+
+
+def _start(n, root, workdir, *extra, mode="train", distributed=True):
+    """`n` processes of one run (n = 1: one process of 4 devices; `distributed` joins it
+    to a coordinator of its own, as the reference does)."""
+    port, procs = _free_port(), []
+    for i in range(n):
+        cmd = [sys.executable, *_args(root, workdir, mode), *extra]
+        if distributed:
+            cmd += [
+                "--config.mesh.distributed=True",
+                f"--config.mesh.coordinator_address=127.0.0.1:{port}",
+                f"--config.mesh.num_processes={n}",
+                f"--config.mesh.process_id={i}",
+            ]
+        log = open(f"{workdir}.{mode}.{len(procs)}.log", "w")  # noqa: SIM115 - closed in _wait
+        procs.append(
+            subprocess.Popen(
+                cmd, cwd=REPO, env=subprocess_env(4 // n), stdout=log, stderr=subprocess.STDOUT
+            )
+        )
+        procs[-1].log = log
+    return procs
+
+
+def _wait(procs, timeout=TIMEOUT_S) -> list[tuple[int, str]]:
+    deadline = time.time() + timeout
+    out = []
+    for p in procs:
+        try:
+            p.wait(timeout=max(deadline - time.time(), 1))
+        except subprocess.TimeoutExpired:
+            for q in procs:
+                q.kill()
+            pytest.fail(f"a process of the run did not end within {timeout} s")
+        p.log.close()
+        out.append((p.returncode, pathlib.Path(p.log.name).read_text()))
+    return out
+
+
+def _run(n, root, workdir, *extra, mode="train", distributed=True):
+    results = _wait(_start(n, root, workdir, *extra, mode=mode, distributed=distributed))
+    for i, (rc, log) in enumerate(results):
+        assert rc == 0, f"process {i} of {n}: exit {rc}\n{log[-4000:]}"
+    return [log for _, log in results]
+
+
+def _metrics(workdir) -> list[dict]:
+    return [json.loads(x) for x in (workdir / "metrics.jsonl").read_text().splitlines()]
+
+
+def _assert_same_params(a, b, tol=1e-6):
+    va, _, sa = checkpoint.restore_variables(a, "latest")
+    vb, _, sb = checkpoint.restore_variables(b, "latest")
+    assert sa == sb
+    diff = jax.tree.map(lambda x, y: float(np.max(np.abs(np.asarray(x) - np.asarray(y)))), va, vb)
+    assert max(jax.tree.leaves(diff)) <= tol
+
+
+def _losses(workdir) -> dict[int, float]:
+    return {m["step"]: m["loss"] for m in _metrics(workdir) if m["split"] == "train"}
+
+
+@pytest.fixture(scope="module")
+def runs(synthetic_root, tmp_path_factory):
+    """(two processes' workdir, one process's workdir, their logs), 4 steps each, trained
+    at the same time."""
+    base = tmp_path_factory.mktemp("multiprocess")
+    two, one = base / "two", base / "one"
+    procs = _start(2, synthetic_root, two, "--config.train.tensorboard=True")
+    procs += _start(1, synthetic_root, one)
+    results = _wait(procs)
+    for i, (rc, log) in enumerate(results):
+        assert rc == 0, f"process {i}: exit {rc}\n{log[-4000:]}"
+    return two, one, [log for _, log in results]
+
+
+def test_two_processes_train_as_one_process_and_only_process_0_writes(runs):
+    two, one, logs = runs
+    # The same global batches in the same order: every step's loss and the final weights.
+    assert _losses(two) == _losses(one) and len(_losses(two)) == 4
+    _assert_same_params(two, one)
+    val = lambda w: [m for m in _metrics(w) if m["split"] == "val"]  # noqa: E731
+    assert val(two) == val(one) and [m["step"] for m in val(two)] == [2, 4]
+    # Written once, by process 0: each metrics line once, one TensorBoard file, the table
+    # printed by process 0 only (the other process validated its share of the scans).
+    lines = [(m["step"], m["split"]) for m in _metrics(two)]
+    assert len(lines) == len(set(lines)) == 6
+    assert len(list((two / "tensorboard").glob("events.out.tfevents.*"))) == 1
+    assert json.loads((two / "config.json").read_text())["mesh"]["num_processes"] == 2
+    assert "traffic-sign" in logs[0] and "traffic-sign" not in logs[1]  # the IoU table
+    assert steps_done(two) == [2, 4] and not in_flight(two)
+
+
+def _resumable_copy(workdir, to, step):
+    """A copy of `workdir` whose latest checkpoint is `step` (metrics up to it)."""
+    shutil.copytree(workdir, to)
+    for s in steps_done(to):
+        if s > step:
+            shutil.rmtree(to / "checkpoints" / str(s))
+    kept = [m for m in _metrics(to) if m["step"] <= step]
+    (to / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in kept))
+    return to
+
+
+def test_a_two_process_checkpoint_resumes_in_one_process(runs, synthetic_root, tmp_path):
+    two, _, _ = runs
+    resumed = _resumable_copy(two, tmp_path / "resumed", 2)
+    (log,) = _run(1, synthetic_root, resumed)
+    assert "resumed from step 2" in log
+    # Steps 3 and 4 read the same batches (the data iterator's position) to the same end.
+    assert _losses(resumed) == _losses(two)
+    _assert_same_params(resumed, two)
+
+
+def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(
+    runs, synthetic_root, tmp_path
+):
+    """One process's checkpoint resumed by two; process 1 frozen then killed while the
+    step-4 checkpoint is still being written: process 0 stops, non-zero, naming it, within
+    the heartbeat timeout; the restart ignores the half-written checkpoint and ends as the
+    uninterrupted run."""
+    two, one, _ = runs
+    work = _resumable_copy(one, tmp_path / "killed", 2)
+    procs = _start(2, synthetic_root, work)
+    deadline = time.time() + TIMEOUT_S
+    while not (in_flight(work) and max(steps_done(work)) == 2):
+        assert procs[1].poll() is None, "the run ended before its step-4 save was caught"
+        assert time.time() < deadline
+        time.sleep(0.002)
+    procs[1].send_signal(signal.SIGSTOP)  # it cannot finish its part of the save now
+    half = [p.name for p in in_flight(work)]
+    assert half, "the save completed before process 1 stopped"
+    procs[1].send_signal(signal.SIGKILL)
+    t0 = time.time()
+    (rc0, log0), _ = _wait(procs)
+    assert rc0 != 0 and time.time() - t0 < HEARTBEAT_S + 30
+    assert "unhealthy" in log0 and "stopped sending heartbeats" in log0, log0[-3000:]
+    assert steps_done(work) == [2] and [p.name for p in in_flight(work)] == half
+    logs = _run(2, synthetic_root, work)
+    assert all("resumed from step 2" in log for log in logs)
+    assert _losses(work) == _losses(two)
+    _assert_same_params(work, two)
+
+
+def test_eval_and_predict_split_the_scans_and_equal_one_process(runs, synthetic_root, tmp_path):
+    two, _, _ = runs
+    evaluated = tmp_path / "evaluated"
+    shutil.copytree(two, evaluated)
+    _run(2, synthetic_root, evaluated, mode="eval")
+    (result,) = [json.loads(p.read_text()) for p in (evaluated / "eval").glob("*.json")]
+    # The one-process run's validation of the same checkpoint, to the last digit.
+    step = result["settings"]["step"]
+    (val,) = [m for m in _metrics(two) if m["split"] == "val" and m["step"] == step]
+    for key in ("point_miou", "point_miou_raw", "pixel_miou", "point_miou_present"):
+        assert result[key] == val[key], key
+    assert result["num_scans"] == 2  # one scan in each process
+    out = tmp_path / "labels"
+    _run(2, synthetic_root, evaluated, f"--output_dir={out}", mode="predict")
+    # Every scan's file once; their labels score as eval scored them.
+    files = sorted(out.glob("sequences/*/predictions/*.label"))
+    assert len(files) == 2 and len(list(out.glob("settings.json"))) == 1
+    ds = datasets.get("synthetic")
+    cfg = checkpoint.load_config(two)
+    cfg.data.root = str(synthetic_root)
+    cm = np.zeros_like(np.asarray(result["point_confusion"]))
+    for rec, path in zip(ds.scan_records(cfg.data, "val", False), files, strict=True):
+        gt = ds.load(rec)["semantic"]
+        pred = ds.label_set.lut()[semantic_kitti.read_label(path, len(gt))[0]]
+        np.add.at(cm, (gt, pred), 1)
+    np.testing.assert_array_equal(cm, result["point_confusion"])
+
+
+@pytest.mark.parametrize("case", ["unreachable", "address", "port taken"])
+def test_a_coordinator_that_cannot_start_is_one_line_and_exit_2(case, synthetic_root, tmp_path):
+    port = _free_port()
+    address, pid, holder = f"127.0.0.1:{port}", 1, None
+    if case == "address":
+        address = "127.0.0.1:port"
+    if case == "port taken":
+        pid, holder = 0, socket.socket()
+        holder.bind(("", port))
+        holder.listen()
+    cmd = [
+        sys.executable, *_args(synthetic_root, tmp_path / "w"), "--config.mesh.distributed=True",
+        f"--config.mesh.coordinator_address={address}", "--config.mesh.num_processes=2",
+        f"--config.mesh.process_id={pid}", "--config.mesh.initialization_timeout_s=2",
+    ]  # fmt: skip
+    try:
+        out = subprocess.run(
+            cmd, cwd=REPO, env=subprocess_env(2), capture_output=True, text=True, timeout=120
+        )
+    finally:
+        if holder is not None:
+            holder.close()
+    assert out.returncode == 2, out.stderr[-2000:]
+    lines = [x for x in out.stderr.splitlines() if x.startswith("error:")]
+    want = {"unreachable": "not reachable within 2 s", "address": "expected HOST:PORT",
+            "port taken": "cannot listen on port"}[case]  # fmt: skip
+    assert len(lines) == 1 and want in lines[0] and "Traceback" not in out.stderr, out.stderr
