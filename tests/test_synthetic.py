@@ -231,7 +231,11 @@ def test_nuscenes_mode(tmp_path):
     assert np.array_equal(pts[:, 4], ring) and np.array_equal(np.unique(ring), np.arange(32))
     assert pts[:, 3].min() >= 0 and pts[:, 3].max() <= 255 and pts[:, 3].max() > 100
     pitch = np.degrees(np.arcsin(pts[:, 2] / np.linalg.norm(pts[:, :3], axis=1)))
-    assert pitch.max() < 10.2 and pitch.min() > -30.2
+    assert pitch.max() < 10.8 and pitch.min() > -30.8
+    # nuScenes numbers its rings from the bottom beam: each ring's elevation rises with it,
+    # at the datasheet's 4/3 degree spacing.
+    mean = np.bincount(ring, pitch) / np.bincount(ring)
+    np.testing.assert_allclose(mean, np.linspace(-30.67, 10.67, 32), atol=0.1)
     road = sem == L.KITTI_RAW["road"]
     assert np.abs(pts[road, 2] + 1.84).max() < 0.06  # 6 sigma of the radial noise at -30 deg
     root = S.write_dataset(tmp_path, sequences=["00"], scans_per_sequence=1, mode="nuscenes")

@@ -16,7 +16,8 @@ with numpy (`raycast`), and the hits become labelled points (`scan`). Every scan
 
 Modes (keys of `SENSORS` and `writer.LAYOUTS`): "hdl64" (Velodyne HDL-64E, SemanticKITTI
 layout, points x, y, z, remission in [0, 1]) and "nuscenes" (Velodyne HDL-32E, 32 beams
-from +10 to -30 degrees, nuScenes layout, points x, y, z, intensity in [0, 255], ring).
+from +10.67 to -30.67 degrees, nuScenes layout, points x, y, z, intensity in [0, 255],
+ring, ring 0 the bottom beam as in nuScenes).
 
 Command line: `python -m rangeformer_jax.data.synthetic --out DIR` (see `__main__`).
 """

@@ -133,11 +133,12 @@ def generate_scan(
     Args:
       rng: numpy Generator or int seed; the scan is a pure function of its state.
       mode: a key of `SENSORS`: "hdl64" (HDL-64E, SemanticKITTI) or "nuscenes" (HDL-32E,
-        32 beams, +10..-30 deg).
+        32 beams, +10.67..-30.67 deg).
       require: SemanticKITTI train-class names that get one guaranteed visible instance
         near the sensor (default None = all 19; () = counts only). A scan whose required
         class has fewer than `Sensor.min_points` points is re-sampled.
-      return_ring: also return the (N,) uint8 beam index (0 = top beam).
+      return_ring: also return the (N,) uint8 beam index as the mode's dataset numbers
+        it: 0 = top beam ("hdl64"), 0 = bottom beam ("nuscenes", its ring column).
 
     Returns:
       points: (N, 4) float32 x, y, z, remission in [0, 1] ("hdl64"), or (N, 5) float32
@@ -156,6 +157,8 @@ def generate_scan(
         points, sem, inst, ring = _scan_once(rng, sensor, required)
         if attempt == _ATTEMPTS - 1 or not _missing(sem, required, sensor.min_points):
             break
+    if sensor.ring_from_bottom:
+        ring = (sensor.num_beams - 1 - ring.astype(np.int64)).astype(np.uint8)
     points = sensor.pack(points, ring)
     if return_ring:
         return points, sem, inst, ring

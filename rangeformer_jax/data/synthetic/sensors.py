@@ -17,7 +17,8 @@ class Sensor:
 
     `intensity_scale` and `ring_channel` describe the point records the sensor's dataset
     stores: remission in [0, 1] and no ring (SemanticKITTI) or intensity in [0, 255]
-    followed by the beam index (nuScenes).
+    followed by the beam index (nuScenes). `ring_from_bottom`: the dataset numbers the
+    beams from the bottom one (nuScenes: ring 0 is the lowest beam), else from the top.
     """
 
     name: str
@@ -29,6 +30,7 @@ class Sensor:
     min_points: int  # a required class with fewer points triggers a re-sample
     intensity_scale: float = 1.0
     ring_channel: bool = False
+    ring_from_bottom: bool = False
 
     @property
     def num_beams(self) -> int:
@@ -60,11 +62,13 @@ HDL64 = Sensor(
     dropout=(0.05, 0.10),
     min_points=15,
 )
-# HDL-32E as mounted on the nuScenes car (1.84 m): 32 beams from +10 to -30 degrees at
-# 20 Hz, so about half the azimuth steps of the HDL-64E at 10 Hz.
+# HDL-32E as mounted on the nuScenes car (1.84 m): 32 beams 4/3 degrees apart from +10.67
+# to -30.67 degrees (its datasheet; the shared nuScenes scan's beams lie at +10.6 to -30.6,
+# median elevation per ring) at 20 Hz, so about half the azimuth steps of the HDL-64E at
+# 10 Hz; nuScenes numbers its rings from the bottom beam.
 HDL32 = Sensor(
     "HDL-32E",
-    blocks=((_lin(10.0, -30.0, 32), 1085),),
+    blocks=((_lin(10.67, -30.67, 32), 1085),),
     height=1.84,
     max_range=80.0,
     range_noise=0.02,
@@ -72,6 +76,7 @@ HDL32 = Sensor(
     min_points=4,
     intensity_scale=255.0,
     ring_channel=True,
+    ring_from_bottom=True,
 )
 # Scan modes: the sensor that each one simulates.
 SENSORS = {"hdl64": HDL64, "nuscenes": HDL32}
