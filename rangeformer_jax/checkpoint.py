@@ -142,7 +142,11 @@ def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
     path = pathlib.Path(workdir) / CONFIG_FILE
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no {CONFIG_FILE}; is {workdir} a training workdir?")
-    return ml_collections.ConfigDict(json.loads(path.read_text()))
+    config = json.loads(path.read_text())
+    # Workdirs written before data.rows existed were trained with rows by elevation.
+    if isinstance(config.get("data"), dict):
+        config["data"].setdefault("rows", "elevation")
+    return ml_collections.ConfigDict(config)
 
 
 def _steps_to_try(ckpt: Checkpoints, workdir, step) -> list[int]:

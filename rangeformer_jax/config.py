@@ -68,6 +68,11 @@ def data_config() -> ml_collections.ConfigDict:
     # A sensor preset (data/sensors.py: kitti, hdl64e, hdl32e, vlp16, vlp32c, os1-64,
     # os1-128) sets fov_up / fov_down and the raw intensity scale of point files; "": none.
     c.sensor = ""
+    # How rows are placed: "elevation" (Eq. 1 within fov_up / fov_down), "ring" (the
+    # point's beam index, ring r in row height-1-r: one row per beam, nothing clamped;
+    # needs files that hold a ring, such as nuScenes', and height = the beam count), or
+    # "dataset": the registry's choice for data.dataset (data/datasets.py; nuScenes: ring).
+    c.rows = "dataset"
     # STR (paper §3.3): Z azimuth views; training sees one random view of W/Z columns,
     # evaluation stacks all Z. 1 = off.
     c.str_views = 1
@@ -406,6 +411,7 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
     try:
         datasets.get(config.data.dataset)
         datasets.normalization(config.data)
+        datasets.rows(config.data)
         if config.data.get("sensor"):
             sensors.get(config.data.sensor)
         models.check_model_config(config.model)

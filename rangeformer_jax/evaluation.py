@@ -129,15 +129,16 @@ def evaluate(
             n_unlabelled += 1
             continue
         res = predictor.predict(
-            scan["points"], scan["semantic"], scan["instance"], source=str(rec.scan_path)
-        )
+            scan["points"], scan["semantic"], scan["instance"], source=str(rec.scan_path),
+            ring=scan["ring"],
+        )  # fmt: skip
         scores.add(res, scan["semantic"], scan["instance"], scan.get("raw"))
         if res.fit is not None:
             fits[ds.scan_name(rec)] = inference.fit_summary(res.fit)
         if viz_dir is not None and n_scans < max_visualize:
             inference.save_pictures(
                 viz_dir, ds.scan_name(rec), scan["points"], res.labels, scan["semantic"],
-                predictor.config, ds.label_set,
+                predictor.config, ds.label_set, scan["ring"],
             )  # fmt: skip
         n_scans += 1
     bar.close()
@@ -185,7 +186,7 @@ def _result(scores: _Scores, predictor, label_set, name, n_scans, n_unlabelled, 
     res["settings"] = {
         "split": name,
         "step": None if step is None else int(step),
-        **predictor.defaults.settings(),
+        **predictor.settings(),
     }
     res["table"] = table
     return res

@@ -4,13 +4,15 @@ grouping and benchmark submissions (paper §3.2 "RangePost", §3.3 STR, appendix
 
     predictor = Predictor.from_workdir("/tmp/demo")         # best, else latest checkpoint
     labels = predictor(points)                              # (N, 4) -> (N,) int32 train ids
+    labels = predictor(points, ring=ring)                   # rows by ring (data.rows)
     labels = predictor(points, postprocess="nla", tta_votes=11)
     semantic, instance = predictor.predict_panoptic(points)  # panoptic models
 
 One scan runs as: (for each TTA vote: transform the points) -> split into `num_sub`
 RangePost sub-clouds (points i::num_sub) -> rasterize each into `str_views` STR azimuth
-views (`data.pipeline.eval_record`) -> all V = num_sub * str_views images of all votes
-stacked along the batch axis and run through the jitted forward in chunks of a fixed
+views (`data.pipeline.eval_record`; with rows by ring, each point's ring follows it into
+every vote and sub-cloud and places its row) -> all V = num_sub * str_views images of
+all votes stacked along the batch axis and run through the jitted forward in chunks of a fixed
 size (one compilation per chunk shape, whatever N is) -> each point takes its pixel's
 prediction in its own sub-cloud / view (every point is placed exactly once) -> kNN or
 NLA inside each image for the points that lost their pixel -> per-point probabilities
@@ -36,8 +38,9 @@ Workdirs (`resolve_config`, `predict_workdir`; `evaluation.evaluate_workdir`): t
 group always comes from WORKDIR/config.json (it must match the checkpoint); the data,
 eval and inference groups come from the command-line config (dataset root, split,
 post-processing, TTA), except that an empty generated (synthetic) root means the
-workdir's generated one. A model group on the command line that differs from the
-workdir's is reported and ignored.
+workdir's generated one, and data.rows "dataset" means the rows the workdir trained
+with. A model group on the command line that differs from the workdir's is reported and
+ignored.
 """
 
 from __future__ import annotations
@@ -61,7 +64,12 @@ from rangeformer_jax import config as config_lib
 from rangeformer_jax import postprocess as pp
 from rangeformer_jax.data import datasets, pipeline, projection, semantic_kitti, sensors
 from rangeformer_jax.data.labels import IGNORE_ID
-from rangeformer_jax.data.point_files import expand_inputs, read_point_file, scan_format
+from rangeformer_jax.data.point_files import (
+    expand_inputs,
+    read_point_file,
+    read_ring,
+    scan_format,
+)
 from rangeformer_jax.models import options as model_options
 
 log = logging.getLogger("rangeformer_jax")
@@ -249,6 +257,7 @@ class Predictor:
                 f"{config.data.dataset!r} has {self.label_set.num_classes} classes"
             )
         self.panoptic = bool(config.model.get("panoptic", False))
+        self.rows = datasets.rows(config.data)  # "elevation" or "ring" (data.rows)
         self.defaults = resolve_options(config, options)
         self.fit_warned = False
         self._forwards: dict = {}
@@ -268,6 +277,11 @@ class Predictor:
         pred.step = at
         return pred
 
+    def settings(self) -> dict:
+        """What decides this predictor's labels besides the weights, for records: the
+        projection's rows and the default inference options (JSON-able)."""
+        return {"rows": self.rows, **self.defaults.settings()}
+
     # ------------------------------------------------------------------ stages
 
     def options(self, **overrides) -> Options:
@@ -286,9 +300,10 @@ class Predictor:
             self._data_configs[n_max] = d
         return self._data_configs[n_max]
 
-    def rasterize(self, points: np.ndarray, opts: Options, semantic=None, instance=None):
+    def rasterize(self, points: np.ndarray, opts: Options, semantic=None, instance=None, ring=None):
         """One stacked evaluation record (V views) per TTA vote; the ground truth, when
-        given, goes into the identity vote's record."""
+        given, goes into the identity vote's record. A vote moves the points, never their
+        beams: every vote's record takes the same `ring` (rows by ring)."""
         transforms = opts.tta_transforms or tta_transforms(
             opts.tta_votes, opts.tta_seed, opts.tta_jitter_std, opts.tta_jitter_clip
         )
@@ -299,7 +314,7 @@ class Predictor:
             identity = t == 0 and opts.tta_transforms is None
             pts = points if identity else _apply_transform(points, tr)
             gt = (semantic, instance) if t == 0 else (None, None)
-            out.append(pipeline.eval_record(pts, gt[0], data, gt[1], **kw))
+            out.append(pipeline.eval_record(pts, gt[0], data, gt[1], ring=ring, **kw))
         return out
 
     def forward_fn(self, dtype: str | None = None):
@@ -373,13 +388,16 @@ class Predictor:
 
     # ------------------------------------------------------------------ public
 
-    def check_fit(self, points: np.ndarray, opts: Options, source: str | None = None) -> dict:
+    def check_fit(
+        self, points: np.ndarray, opts: Options, source: str | None = None, ring=None
+    ) -> dict:
         """`projection.sensor_fit` of a scan against this model's projection and input
         normalisation, with its "problems": warned about once per Predictor (the first
-        scan that has any), or raised (SensorFitError) with fit_check="strict"."""
+        scan that has any), or raised (SensorFitError) with fit_check="strict". With rows
+        by ring (`ring`, the points' beam indices) no point is clamped."""
         d = self.config.data
         up, down = float(d.fov_up), float(d.fov_down)
-        fit = projection.sensor_fit(points, up, down, *datasets.normalization(d))
+        fit = projection.sensor_fit(points, up, down, *datasets.normalization(d), ring=ring)
         fit["problems"] = projection.fit_problems(fit, up, down)
         if fit["problems"]:
             what = f"{source or 'a scan'} does not fit the model's projection: " + "; ".join(
@@ -395,19 +413,30 @@ class Predictor:
 
     def predict(
         self, points, semantic=None, instance=None, want_proba: bool = False,
-        group_instances: bool | None = None, source: str | None = None, **overrides,
+        group_instances: bool | None = None, source: str | None = None, ring=None,
+        **overrides,
     ) -> Prediction:  # fmt: skip
         """The whole prediction of one scan (points (N, >=4) x, y, z, intensity); the
         ground truth `semantic` / `instance`, when given, is rasterized into the record
         for pixel-level scores. `group_instances` (default: for panoptic models) adds the
         instances, and their points take their instance's majority class. `source` names
-        the scan in the fit check's messages."""
+        the scan in the fit check's messages and errors. `ring` (N,): each point's beam
+        index (a nuScenes file's fifth column), required when the model places rows by
+        ring (`self.rows`, data.rows), ignored otherwise."""
         opts = self.options(**overrides)
         points = _check_points(points)
         n = points.shape[0]
-        fit = None if opts.fit_check == "off" else self.check_fit(points, opts, source)
+        if self.rows == "ring":
+            ring = datasets.require_ring(ring, source or "the points")
+            try:  # checked once here, where the scan can be named
+                projection.ring_rows(ring, int(self.config.data.height), n)
+            except ValueError as e:
+                raise ValueError(f"{source or 'the points'}: {e}") from None
+        else:
+            ring = None
+        fit = None if opts.fit_check == "off" else self.check_fit(points, opts, source, ring)
         t0 = time.perf_counter()
-        records = self.rasterize(points, opts, semantic, instance)
+        records = self.rasterize(points, opts, semantic, instance, ring)
         t1 = time.perf_counter()
         v = records[0].num_views
         images = np.concatenate([r.range_image for r in records])
@@ -444,23 +473,27 @@ class Predictor:
         self.last_timing = {"rasterize": t1 - t0, "forward": t2 - t1, "postprocess": t3 - t2}
         return result
 
-    def __call__(self, points: np.ndarray, **overrides) -> np.ndarray:
+    def __call__(self, points: np.ndarray, ring=None, **overrides) -> np.ndarray:
         """(N,) int32 train ids of points (N, >=4) x, y, z, intensity (any N), from the
-        semantic head alone (`predict_panoptic` adds the instance vote)."""
-        return self.predict(points, group_instances=False, **overrides).labels
+        semantic head alone (`predict_panoptic` adds the instance vote); `ring` as in
+        `predict`."""
+        return self.predict(points, group_instances=False, ring=ring, **overrides).labels
 
-    def predict_proba(self, points: np.ndarray, **overrides) -> np.ndarray:
+    def predict_proba(self, points: np.ndarray, ring=None, **overrides) -> np.ndarray:
         """(N, C) float32 per-point class probabilities averaged over the TTA votes; `argmax`
         of a row is the semantic pipeline's label, except for unplaceable points
         (non-finite, at the origin), whose rows are 0 and whose label is the scan's most
         frequent class."""
-        return self.predict(points, want_proba=True, group_instances=False, **overrides).proba
+        res = self.predict(points, want_proba=True, group_instances=False, ring=ring, **overrides)
+        return res.proba
 
-    def predict_panoptic(self, points: np.ndarray, **overrides) -> tuple[np.ndarray, np.ndarray]:
+    def predict_panoptic(
+        self, points: np.ndarray, ring=None, **overrides
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(semantic (N,) int32, instance (N,) int32, 0 = none) for a panoptic model."""
         if not self.panoptic:
             raise ValueError("predict_panoptic: the model has no panoptic head (model.panoptic)")
-        res = self.predict(points, **overrides)
+        res = self.predict(points, ring=ring, **overrides)
         return res.labels, res.instance
 
 
@@ -494,7 +527,10 @@ def resolve_config(config, workdir) -> ml_collections.ConfigDict:
     if d.get("normalization", "dataset") != norm:
         log.warning("data.normalization=%r: using the training run's %r", d["normalization"], norm)
     d["normalization"] = norm
-    for key in ("dataset", "height", "width", "fov_up", "fov_down"):
+    # Rows as the model trained, unless given: "dataset" means the registry's choice now.
+    if d.get("rows", "dataset") == "dataset":
+        d["rows"] = trained.data.rows
+    for key in ("dataset", "height", "width", "fov_up", "fov_down", "rows"):
         if key in trained.data and d.get(key) != trained.data[key]:
             log.warning("data.%s=%r differs from the training run's %r", key, d.get(key),
                         trained.data[key])  # fmt: skip
@@ -521,13 +557,18 @@ def _resolve_root(d: dict, trained_data) -> None:
         d["root"] = trained_data.root
 
 
-def save_pictures(out_dir: pathlib.Path, name: str, points, pred, gt, config, label_set) -> None:
-    """NAME_range.png and NAME_bev.png of one scan's prediction (and ground truth)."""
+def save_pictures(
+    out_dir: pathlib.Path, name: str, points, pred, gt, config, label_set, ring=None
+) -> None:
+    """NAME_range.png and NAME_bev.png of one scan's prediction (and ground truth); `ring`
+    places the range picture's rows when the config's rows are by ring."""
     from rangeformer_jax import viz
-    from rangeformer_jax.data import projection
 
     d = config.data
-    proj = projection.rasterize(points, int(d.height), int(d.width), d.fov_up, d.fov_down)
+    ring = ring if datasets.rows(d) == "ring" else None
+    proj = projection.rasterize(
+        points, int(d.height), int(d.width), d.fov_up, d.fov_down, ring=ring
+    )
     pred_img = projection.gather_image(pred, proj.proj_idx, 0)
     gt_img = None
     if gt is not None:
@@ -589,15 +630,15 @@ def option_sources(
 
 
 def _predict_scan(predictor: Predictor, ds, rec):
-    """(points, semantic, instance) of one scan to predict; an empty sweep gets an empty
-    prediction (the benchmark servers check that every scan has a file)."""
+    """(points, ring, semantic, instance, fit) of one scan to predict; an empty sweep gets
+    an empty prediction (the benchmark servers check that every scan has a file)."""
     if pathlib.Path(rec.scan_path).stat().st_size == 0:
         log.warning("%s: empty scan; writing an empty prediction", rec.scan_path)
         inst = np.zeros(0, np.int32) if predictor.panoptic else None
-        return np.zeros((0, 4), np.float32), np.zeros(0, np.int32), inst, None
-    pts = ds.read_points(rec)
-    res = predictor.predict(pts, source=str(rec.scan_path))
-    return pts, res.labels, res.instance, res.fit
+        return np.zeros((0, 4), np.float32), None, np.zeros(0, np.int32), inst, None
+    pts, ring = ds.read_points(rec)
+    res = predictor.predict(pts, source=str(rec.scan_path), ring=ring)
+    return pts, ring, res.labels, res.instance, res.fit
 
 
 def predict_workdir(
@@ -627,7 +668,7 @@ def predict_workdir(
     split = "val" if split is None else split
     records = ds.scan_records(cfg.data, split, require_labels=False)
     name = datasets.split_name(cfg.data, split)
-    settings = {"split": name, "step": int(predictor.step), **predictor.defaults.settings()}
+    settings = {"split": name, "step": int(predictor.step), **predictor.settings()}
     sources = option_sources(cfg, "predict", cli_keys, options)
     print_settings("predict", settings, sources)
     settings["sources"], settings["fit"] = sources, {}
@@ -637,7 +678,7 @@ def predict_workdir(
     for rec in records:
         bar.update(1)
         try:
-            pts, sem, inst, fit = _predict_scan(predictor, ds, rec)
+            pts, ring, sem, inst, fit = _predict_scan(predictor, ds, rec)
         except (pipeline.DataError, ValueError, OSError) as e:
             report_failure(failures, rec.scan_path, e)
             continue
@@ -645,7 +686,9 @@ def predict_workdir(
             settings["fit"][ds.scan_name(rec)] = fit_summary(fit)
         ds.write_prediction(out, name, rec, sem, inst)
         if visualize and n_vis < int(ev.max_visualize) and len(pts):
-            save_pictures(out / "viz", ds.scan_name(rec), pts, sem, None, cfg, predictor.label_set)
+            save_pictures(
+                out / "viz", ds.scan_name(rec), pts, sem, None, cfg, predictor.label_set, ring
+            )
             n_vis += 1
     bar.close()
     ds.finish_submission(out, name, predictor.panoptic)
@@ -665,7 +708,7 @@ def _predict_setup(config, workdir, step, options: dict):
 def fit_summary(fit: dict) -> dict:
     """A scan's fit as settings.json records it: what the network could not see as it
     trained (clamped points) and what does not fit."""
-    keys = ("points", "clamped", "outside_fraction", "elevation_deg", "intensity_p99",
+    keys = ("points", "rows", "clamped", "outside_fraction", "elevation_deg", "intensity_p99",
             "range_ratio", "problems")  # fmt: skip
     return {k: fit[k] for k in keys if k in fit}
 
@@ -694,7 +737,8 @@ def predict_files(
     cli_keys: Collection[str] = (), **options,
 ) -> list[str]:  # fmt: skip
     """Label every point file `inputs` matches (a file, a folder or a glob; KITTI `.bin`,
-    nuScenes `.pcd.bin`, `.npy` N x >=4 float) and write OUT/<name>.label (uint32 raw ids
+    nuScenes `.pcd.bin`, `.npy` N x >=4 float; with rows by ring, files that hold a ring:
+    `.pcd.bin`) and write OUT/<name>.label (uint32 raw ids
     in the SemanticKITTI format; instance ids in the upper 16 bits for panoptic models),
     pictures under OUT/viz/ with `visualize`, and OUT/settings.json. Unreadable files are
     reported, skipped and listed (the returned failures, OUT/failures.txt). TTA votes and
@@ -702,7 +746,7 @@ def predict_files(
     out = pathlib.Path(output_dir)
     files = expand_inputs(inputs)
     cfg, ev, predictor = _predict_setup(config, workdir, step, options)
-    settings = {"input": str(inputs), "step": int(predictor.step), **predictor.defaults.settings()}
+    settings = {"input": str(inputs), "step": int(predictor.step), **predictor.settings()}
     sources = option_sources(cfg, "predict", cli_keys, options)
     print_settings("predict", settings, sources)
     settings["sources"], settings["fit"] = sources, {}
@@ -717,7 +761,8 @@ def predict_files(
         name = str(path.with_name(stem)).strip("/").replace("/", "_") if stem in repeated else stem
         try:
             points = read_point_file(path, sensors.intensity_scale(cfg.data, None))
-            res = predictor.predict(points, source=str(path))
+            ring = read_ring(path) if predictor.rows == "ring" else None
+            res = predictor.predict(points, source=str(path), ring=ring)
         except (pipeline.DataError, ValueError, OSError) as e:
             report_failure(failures, path, e)
             continue
@@ -727,7 +772,9 @@ def predict_files(
             out / f"{name}.label", res.labels, res.instance, predictor.label_set
         )
         if visualize and n_vis < int(ev.max_visualize):
-            save_pictures(out / "viz", name, points, res.labels, None, cfg, predictor.label_set)
+            save_pictures(
+                out / "viz", name, points, res.labels, None, cfg, predictor.label_set, ring
+            )
             n_vis += 1
     bar.close()
     return _finish(out, settings, failures, len(files), "files")

@@ -446,6 +446,9 @@ def prepare(config, workdir: pathlib.Path):
     config_lib.validate_config(config, mesh_size(config))
     config = ml_collections.ConfigDict(config.to_dict())
     sensors.apply(config.data)
+    # The workdir records the rows the model trains on, not "dataset": the registry's
+    # choice may change, the model's may not.
+    config.data.rows = datasets.rows(config.data)
     config.data = datasets.prepare_root(config.data, workdir, jax.process_index())
     mesh = make_mesh(config)
     if jax.process_index() == 0:

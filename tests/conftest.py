@@ -5,8 +5,10 @@ from __future__ import annotations
 import contextlib
 import importlib
 import importlib.util
+import json
 import os
 import pathlib
+import shutil
 
 # XLA's legacy CPU emitters compile the tests' small programs in about half the time of
 # the fusion emitters (the test model's train step: 10 s against 19 s); what the tests
@@ -112,6 +114,66 @@ def nuscenes_scan_path() -> pathlib.Path:
     if not files:
         pytest.skip(f"real nuScenes sample not found under {NUSCENES_ROOT}")
     return files[0]
+
+
+def write_nuscenes_layout(tmp_path, scan_path, with_panoptic=True):
+    """A tiny nuScenes v1.0-mini layout around the real scan under tmp_path/nuscenes: two
+    scenes, one key frame each, random lidarseg (and panoptic) labels. (root, version, N)."""
+    import numpy as np
+
+    version = "v1.0-mini"
+    root = tmp_path / "nuscenes"
+    (root / "samples" / "LIDAR_TOP").mkdir(parents=True)
+    (root / version).mkdir()
+    (root / "lidarseg" / version).mkdir(parents=True)
+    (root / "panoptic" / version).mkdir(parents=True)
+    n = os.path.getsize(scan_path) // 20
+    rng = np.random.default_rng(0)
+    sample_data, samples, scenes, lidarseg, panoptic = [], [], [], [], []
+    for i, scene_name in enumerate(["scene-0061", "scene-0103"]):
+        fname = f"samples/LIDAR_TOP/scan{i}.pcd.bin"
+        shutil.copy(scan_path, root / fname)
+        sd_tok, s_tok, sc_tok = f"sd{i}", f"s{i}", f"sc{i}"
+        sample_data.append(
+            {
+                "token": sd_tok,
+                "sample_token": s_tok,
+                "filename": fname,
+                "is_key_frame": True,
+                "timestamp": i,
+            }
+        )
+        sample_data.append(
+            {
+                "token": f"sweep{i}",
+                "sample_token": s_tok,
+                "is_key_frame": False,
+                "filename": f"sweeps/LIDAR_TOP/x{i}.pcd.bin",
+                "timestamp": i,
+            }
+        )
+        samples.append({"token": s_tok, "scene_token": sc_tok})
+        scenes.append({"token": sc_tok, "name": scene_name})
+        raw = rng.choice([0, 9, 17, 24, 30], size=n).astype(np.uint8)
+        seg = f"lidarseg/{version}/{sd_tok}_lidarseg.bin"
+        raw.tofile(root / seg)
+        lidarseg.append({"token": f"l{i}", "sample_data_token": sd_tok, "filename": seg})
+        if with_panoptic:
+            inst = np.where(raw == 17, 1 + (np.arange(n) % 3), 0)
+            pan = f"panoptic/{version}/{sd_tok}_panoptic.npz"
+            np.savez_compressed(
+                root / pan, data=(raw.astype(np.uint16) * 1000 + inst).astype(np.uint16)
+            )
+            panoptic.append({"token": f"p{i}", "sample_data_token": sd_tok, "filename": pan})
+    for name, table in [
+        ("sample_data", sample_data),
+        ("sample", samples),
+        ("scene", scenes),
+        ("lidarseg", lidarseg),
+        ("panoptic", panoptic),
+    ]:
+        (root / version / f"{name}.json").write_text(json.dumps(table))
+    return root, version, n
 
 
 @pytest.fixture(scope="session")

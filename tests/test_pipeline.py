@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import write_nuscenes_layout
 
 from rangeformer_jax import config as config_lib
 from rangeformer_jax import evaluation
@@ -283,11 +284,14 @@ def test_eval_record_unplaced_points_and_limits(nuscenes_scan_path):
     d.dataset = "nuscenes"
     d.height, d.width, d.str_views, d.n_max = 32, 480, 2, 40000
     d.fov_up, d.fov_down = P.NUSCENES_FOV
-    points = nu.read_scan(nuscenes_scan_path)[:, :4].copy()
+    raw = nu.read_scan(nuscenes_scan_path)
+    points, ring = raw[:, :4].copy(), raw[:, 4].astype(np.int32)
     points[:, 3] /= 255.0
     points[5] = np.nan  # cannot be placed
     points[6, :3] = 0.0  # origin
-    rec = PL.eval_record(points, None, d)
+    with pytest.raises(ValueError, match="needs each point's ring"):
+        PL.eval_record(points, None, d)  # nuScenes places rows by ring
+    rec = PL.eval_record(points, None, d, ring=ring)
     n = len(points)
     assert rec.range_image.shape == (2, 32, 240, 6)
     assert rec.point_view[5] == rec.point_view[6] == -1
@@ -296,9 +300,13 @@ def test_eval_record_unplaced_points_and_limits(nuscenes_scan_path):
     assert back[5] == back[6] == -7 and (back[np.arange(n) != 5] >= -7).all()
     placed = rec.point_view[:n] >= 0
     assert placed.sum() == n - 2 and (back[placed] >= 0).all()
+    # rows by ring in every RangePost sub-cloud and STR view: ring r in row 31 - r
+    sub = PL.eval_record(points, None, d, ring=ring, num_sub=3)
+    assert sub.num_views == 6 and (sub.point_view[:n][placed] >= 0).all()
+    np.testing.assert_array_equal(sub.point_v[:n][placed], 31 - ring[placed])
     d.n_max = 1000
     with pytest.raises(ValueError, match="n_max"):
-        PL.eval_record(points, None, d)
+        PL.eval_record(points, None, d, ring=ring)
     with pytest.raises(ValueError, match="do not match"):
         PL.points_from_views(np.zeros((1, 32, 240)), rec)
 
@@ -343,3 +351,74 @@ def test_evaluating_a_split_without_labels_is_an_error(tmp_path):
     recs = _records(d, "val")  # prediction (e.g. the test split) is fine
     assert not datasets.has_labels(recs[0])
     assert datasets.has_labels(evaluation.check_scorable(d, "train")[0])
+
+
+def _ring_coded_nuscenes(tmp_path, scan_path):
+    """The tiny nuScenes layout with each scan's intensity replaced by a code of its points'
+    ring and of the scan (8 * ring + 4 * scan, out of 255): it survives CommonAug and moves
+    with its pixel through RangeAug, so the output image says where each pixel came from."""
+    root, version, _ = write_nuscenes_layout(tmp_path, scan_path, with_panoptic=False)
+    for i in range(2):
+        path = root / "samples" / "LIDAR_TOP" / f"scan{i}.pcd.bin"
+        raw = nu.read_scan(path)
+        raw[:, 3] = 8 * raw[:, 4] + 4 * i
+        raw.tofile(path)
+    d = config_lib.data_config()
+    d.update(dataset="nuscenes", root=str(root), version=version, train_split="all")
+    d.height, d.width = 32, 256
+    d.fov_up, d.fov_down = P.NUSCENES_FOV
+    d.common_aug_probs = (1.0, 1.0, 1.0, 1.0, 1.0)  # scale, rotate, jitter, flip, drop
+    d.range_aug_probs = (1.0, 1.0, 1.0, 1.0)  # mix, union, paste, shift
+    d.paste_classes = (1, 4)  # classes of the random labels
+    return d
+
+
+def test_rows_by_ring_survive_common_aug_and_range_aug(tmp_path, nuscenes_scan_path):
+    """Rows by ring through the whole training record: CommonAug moves the points (scale,
+    rotation, jitter, flip) and drops some, RangeAug mixes, pastes and unions two scans and
+    shifts the result; every occupied pixel of row r still holds a point of ring 31 - r,
+    from either scan. By elevation, the same record breaks that."""
+    d = _ring_coded_nuscenes(tmp_path, nuscenes_scan_path)
+    records = _records(d, "train")
+    mean, std = P.NUSCENES_MEAN[4], P.NUSCENES_STD[4]
+    sources = set()
+    for epoch in range(4):
+        ex = PL.TrainTransform(d, records, seed=0).example(0, epoch)
+        img = ex["range_image"]
+        occ = img[..., 5] == 1
+        code = np.rint((img[..., 4] * std + mean) * 255.0).astype(int)
+        rows = np.broadcast_to(np.arange(32)[:, None], occ.shape)
+        np.testing.assert_array_equal(code[occ] // 8, 31 - rows[occ])
+        sources |= set(np.unique(code[occ] % 8 // 4).tolist())
+    assert sources == {0, 1}  # pixels of both scans were checked
+    d.rows = "elevation"
+    img = PL.TrainTransform(d, records, seed=0).example(0, 0)["range_image"]
+    occ = img[..., 5] == 1
+    code = np.rint((img[..., 4] * std + mean) * 255.0).astype(int)
+    rows = np.broadcast_to(np.arange(32)[:, None], occ.shape)
+    assert (code[occ] // 8 != 31 - rows[occ]).mean() > 0.05
+
+
+def test_rows_by_ring_need_a_ring_and_one_row_per_beam(tmp_path, synthetic_root):
+    d = _config(synthetic_root, rows="ring")
+    with pytest.raises(ValueError, match="dataset 'synthetic' hold no ring"):
+        PL.make_train_loader(d, 1, process=(0, 1))
+    c = config_lib.get_config()
+    c.data.dataset, c.data.rows, c.model.num_classes = "nuscenes", "ring", 17
+    c.data.height = 64
+    with pytest.raises(config_lib.ConfigError, match="data.height must be 32, got 64"):
+        config_lib.validate_config(c, 1)
+    c.data.height, c.data.rows = 32, "beam"
+    with pytest.raises(config_lib.ConfigError, match="data.rows='beam'"):
+        config_lib.validate_config(c, 1)
+    c.data.rows = "dataset"
+    config_lib.validate_config(c, 1)
+    assert datasets.rows(c.data) == "ring"  # the registry's choice for nuScenes
+    assert datasets.rows(_config(synthetic_root)) == "elevation"
+    # a scan without ring ids, where rows are by ring: named
+    with pytest.raises(PL.DataError, match=r"scan\.bin: no ring \(beam\) index per point"):
+        PL._rasterize_pair(
+            PL._TrainOptions.from_config(c.data, 0),
+            {"points": np.ones((4, 4), np.float32), "semantic": None, "instance": None},
+            np.random.default_rng(0), 0, "scan.bin",
+        )  # fmt: skip

@@ -301,3 +301,72 @@ def test_rasterize_properties(pts, dup, width):
         assert depth[proj.v[i], proj.u[i]] <= np.float32(
             np.linalg.norm(pts[i, :3].astype(np.float64))
         ) * (1 + 1e-6)
+
+
+# ----------------------------------------------------------------------------- rows by ring
+
+
+def _nuscenes_points_and_ring(path):
+    from rangeformer_jax.data import nuscenes as nu
+
+    raw = nu.read_scan(path)
+    points = raw[:, :4].copy()
+    points[:, 3] /= 255.0
+    return points, raw[:, 4].astype(np.int32)
+
+
+def test_nuscenes_ring_zero_is_the_bottom_beam(nuscenes_scan_path):
+    """Which end ring 0 is, from the data: each ring's median elevation (points beyond
+    3 m, away from the vehicle) rises with its index, 4/3 degrees a ring."""
+    points, ring = _nuscenes_points_and_ring(nuscenes_scan_path)
+    d = np.linalg.norm(points[:, :3].astype(np.float64), axis=1)
+    elev = np.degrees(np.arcsin(points[:, 2] / np.maximum(d, 1e-9)))
+    far = d > 3.0
+    med = np.array([np.median(elev[far & (ring == k)]) for k in range(32)])
+    assert np.all(np.diff(med) > 1.0) and -31 < med[0] < -30 and 10 < med[31] < 11
+
+
+def test_nuscenes_rows_by_ring_clamp_none_of_the_shared_scan(nuscenes_scan_path):
+    """With the nuScenes config's field of view (+10 to -30 degrees), rows by elevation
+    clamp 8.2% of the shared scan's points into the edge rows; rows by ring clamp none:
+    every point lands in its beam's row (ring r in row 31 - r), in Eq. 1's column."""
+    points, ring = _nuscenes_points_and_ring(nuscenes_scan_path)
+    mean, std = P.NUSCENES_MEAN, P.NUSCENES_STD
+    by_elev = P.sensor_fit(points, *P.NUSCENES_FOV, mean, std)
+    elev = np.degrees(np.arcsin(points[:, 2] / np.linalg.norm(points[:, :3], axis=1)))
+    outside = int(((elev > 10.0) | (elev < -30.0)).sum())  # an independent count
+    assert by_elev["clamped"] == outside == 2851 and by_elev["rows"] == "elevation"
+    by_ring = P.sensor_fit(points, *P.NUSCENES_FOV, mean, std, ring=ring)
+    assert by_ring["clamped"] == 0 and by_ring["outside_fraction"] == 0.0
+    assert by_ring["rows"] == "ring" and P.fit_problems(by_ring, *P.NUSCENES_FOV) == []
+
+    proj = P.rasterize(points, 32, 1920, *P.NUSCENES_FOV, labels=ring, ring=ring)
+    elev_proj = P.rasterize(points, 32, 1920, *P.NUSCENES_FOV)
+    assert proj.num_dropped == 0
+    np.testing.assert_array_equal(proj.v, 31 - ring)
+    np.testing.assert_array_equal(proj.u, elev_proj.u)
+    # each occupied pixel holds the closest point of its beam and column
+    vv, uu = np.nonzero(proj.mask)
+    np.testing.assert_array_equal(proj.label[vv, uu], 31 - vv)
+    depth = np.linalg.norm(points[:, :3], axis=1).astype(np.float32)
+    best = np.full(32 * 1920, np.inf, np.float32)
+    np.minimum.at(best, proj.v * 1920 + proj.u, depth)
+    np.testing.assert_array_equal(depth[proj.proj_idx[vv, uu]], best[vv * 1920 + uu])
+    # STR views are column blocks of it, as by elevation
+    views, _ = P.rasterize_views(points, 32, 1920, 2, *P.NUSCENES_FOV, ring=ring)
+    np.testing.assert_array_equal(
+        np.concatenate([v.proj_idx for v in views], axis=1), proj.proj_idx
+    )
+
+
+def test_ring_rows_reject_what_has_no_row():
+    pts = np.tile(np.array([[5.0, 1.0, 0.2, 0.5]], np.float32), (4, 1))
+    assert P.rasterize(pts, 16, 64, ring=np.array([0, 1, 15, 3])).v.tolist() == [15, 14, 0, 12]
+    with pytest.raises(ValueError, match=r"ring indices 0\.\.16 do not fit an image of 16 rows"):
+        P.rasterize(pts, 16, 64, ring=np.array([0, 1, 16, 3]))
+    with pytest.raises(ValueError, match="do not fit"):
+        P.rasterize(pts, 16, 64, ring=np.array([0, -1, 2, 3]))
+    with pytest.raises(ValueError, match="fractions"):
+        P.rasterize(pts, 16, 64, ring=np.array([0.0, 1.5, 2.0, 3.0]))
+    with pytest.raises(ValueError, match=r"ring has shape \(3,\) for 4 points"):
+        P.rasterize(pts, 16, 64, ring=np.arange(3))

@@ -1,11 +1,8 @@
 """SemanticKITTI / ScribbleKITTI / nuScenes readers and their errors on bad input."""
 
-import json
-import os
-import shutil
-
 import numpy as np
 import pytest
+from conftest import write_nuscenes_layout
 
 from rangeformer_jax.data import labels as L
 from rangeformer_jax.data import nuscenes as nus
@@ -128,65 +125,8 @@ def test_write_predictions_round_trip(tmp_path):
         sk.write_predictions(tmp_path, "11", "000008", np.array([20]))
 
 
-def _nuscenes_layout(tmp_path, scan_path, with_panoptic=True):
-    """A tiny nuScenes v1.0-mini layout around the real scan: two scenes, one key frame each."""
-    version = "v1.0-mini"
-    root = tmp_path / "nuscenes"
-    (root / "samples" / "LIDAR_TOP").mkdir(parents=True)
-    (root / version).mkdir()
-    (root / "lidarseg" / version).mkdir(parents=True)
-    (root / "panoptic" / version).mkdir(parents=True)
-    n = os.path.getsize(scan_path) // 20
-    rng = np.random.default_rng(0)
-    sample_data, samples, scenes, lidarseg, panoptic = [], [], [], [], []
-    for i, scene_name in enumerate(["scene-0061", "scene-0103"]):
-        fname = f"samples/LIDAR_TOP/scan{i}.pcd.bin"
-        shutil.copy(scan_path, root / fname)
-        sd_tok, s_tok, sc_tok = f"sd{i}", f"s{i}", f"sc{i}"
-        sample_data.append(
-            {
-                "token": sd_tok,
-                "sample_token": s_tok,
-                "filename": fname,
-                "is_key_frame": True,
-                "timestamp": i,
-            }
-        )
-        sample_data.append(
-            {
-                "token": f"sweep{i}",
-                "sample_token": s_tok,
-                "is_key_frame": False,
-                "filename": f"sweeps/LIDAR_TOP/x{i}.pcd.bin",
-                "timestamp": i,
-            }
-        )
-        samples.append({"token": s_tok, "scene_token": sc_tok})
-        scenes.append({"token": sc_tok, "name": scene_name})
-        raw = rng.choice([0, 9, 17, 24, 30], size=n).astype(np.uint8)
-        seg = f"lidarseg/{version}/{sd_tok}_lidarseg.bin"
-        raw.tofile(root / seg)
-        lidarseg.append({"token": f"l{i}", "sample_data_token": sd_tok, "filename": seg})
-        if with_panoptic:
-            inst = np.where(raw == 17, 1 + (np.arange(n) % 3), 0)
-            pan = f"panoptic/{version}/{sd_tok}_panoptic.npz"
-            np.savez_compressed(
-                root / pan, data=(raw.astype(np.uint16) * 1000 + inst).astype(np.uint16)
-            )
-            panoptic.append({"token": f"p{i}", "sample_data_token": sd_tok, "filename": pan})
-    for name, table in [
-        ("sample_data", sample_data),
-        ("sample", samples),
-        ("scene", scenes),
-        ("lidarseg", lidarseg),
-        ("panoptic", panoptic),
-    ]:
-        (root / version / f"{name}.json").write_text(json.dumps(table))
-    return root, version, n
-
-
 def test_nuscenes_reader_on_the_real_scan(tmp_path, nuscenes_scan_path):
-    root, version, n = _nuscenes_layout(tmp_path, nuscenes_scan_path)
+    root, version, n = write_nuscenes_layout(tmp_path, nuscenes_scan_path)
     assert n == 34688
     recs = nus.scan_index(root, version, split="all", require_labels=True)
     assert [r.scene for r in recs] == ["scene-0061", "scene-0103"]
@@ -201,7 +141,7 @@ def test_nuscenes_reader_on_the_real_scan(tmp_path, nuscenes_scan_path):
 
 
 def test_nuscenes_lidarseg_only_and_errors(tmp_path, nuscenes_scan_path):
-    root, version, n = _nuscenes_layout(tmp_path, nuscenes_scan_path, with_panoptic=False)
+    root, version, n = write_nuscenes_layout(tmp_path, nuscenes_scan_path, with_panoptic=False)
     rec = nus.scan_index(root, version, split="all")[0]
     data = nus.load_record(rec)
     assert data["instance"] is None and data["semantic"].shape == (n,)

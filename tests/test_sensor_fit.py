@@ -13,7 +13,8 @@ import pytest
 
 from rangeformer_jax import config as config_lib
 from rangeformer_jax import evaluation, inference
-from rangeformer_jax.data import point_files, sensors
+from rangeformer_jax.data import labels as L
+from rangeformer_jax.data import point_files, projection, sensors
 from rangeformer_jax.data import semantic_kitti as sk
 
 pytestmark = pytest.mark.xdist_group("trained_run")  # reads the session's trained run
@@ -91,6 +92,10 @@ def test_estimate_reads_the_field_of_view_and_beams(kitti_root, nuscenes_scan_pa
     f = nuscenes_scan_path
     nu = sensors.estimate([(point_files.read_point_file(f), point_files.read_ring(f))])
     assert nu["beams"] == 32 and nu["beams_from"] == "ring ids"
+    assert nu["rings"] == 32 and nu["ring_zero"] == "bottom" and "rings" not in kitti
+    flipped = 31 - point_files.read_ring(f)  # numbered from the top, as Ouster does
+    est = sensors.estimate([(point_files.read_point_file(f), flipped)])
+    assert est["ring_zero"] == "top"
     assert nu["fov_up"] == pytest.approx(10.8, abs=0.3)
 
 
@@ -115,3 +120,78 @@ def test_bad_point_files_are_named_and_skipped(
     assert "holds 5 columns per point" in by_name["sweep.bin"]
     assert (tmp_path / "out" / "good.label").exists()
     assert not (tmp_path / "out" / "nan.label").exists()
+
+
+def _row_predictor():
+    """A nuScenes Predictor (rows by ring, the dataset's choice) whose "network" labels
+    every pixel by its row alone (class 1 + row % 16), with RangePost (3 sub-clouds), 2 STR
+    views and 3 TTA votes: a point's label then says which row each vote put it in."""
+    c = config_lib.get_config()
+    c.data.update(dataset="nuscenes", height=32, width=128, n_max=40000)
+    c.data.fov_up, c.data.fov_down = projection.NUSCENES_FOV
+    c.model.num_classes = 17
+    predictor = inference.Predictor(
+        None, {}, {}, c, num_sub=3, str_views=2, tta_votes=3, postprocess="none"
+    )
+
+    def forward(images, batch, dtype=None):
+        rows = np.arange(images.shape[1])
+        onehot = np.eye(17, dtype=np.float32)[1 + rows % 16] * 10.0  # [H, C]
+        return {"logits": np.broadcast_to(onehot[None, :, None], images.shape[:3] + (17,))}
+
+    predictor.forward = forward
+    predictor.step = 0
+    return predictor
+
+
+def test_predicting_by_ring_labels_each_point_from_its_rings_row(
+    nuscenes_scan_path, tmp_path, monkeypatch
+):
+    """Every TTA vote (rotated, flipped, jittered points) and every sub-cloud puts a point in
+    its ring's row, so each point gets that row's label; the fit check clamps none of the
+    shared scan's points (by elevation, +10 to -30 degrees: 8.2%)."""
+    predictor = _row_predictor()
+    assert predictor.rows == "ring" and predictor.settings()["rows"] == "ring"
+    points = point_files.read_point_file(nuscenes_scan_path)
+    ring = point_files.read_ring(nuscenes_scan_path)
+    want = 1 + (31 - ring) % 16
+    res = predictor.predict(points, ring=ring)
+    np.testing.assert_array_equal(res.labels, want)
+    assert res.fit["rows"] == "ring" and res.fit["clamped"] == 0 and res.fit["problems"] == []
+    with pytest.raises(ValueError, match=r"scan\.pcd\.bin: no ring \(beam\) index"):
+        predictor.predict(points, source="scan.pcd.bin")
+    with pytest.raises(ValueError, match=r"scan\.pcd\.bin: ring indices 0\.\.40 do not fit"):
+        predictor.predict(points, ring=np.where(ring == 3, 40, ring), source="scan.pcd.bin")
+
+    # predict mode on files: a .pcd.bin gives its ring column; a KITTI .bin has none
+    src = tmp_path / "scans"
+    src.mkdir()
+    (src / "a.pcd.bin").write_bytes(nuscenes_scan_path.read_bytes())
+    points.tofile(src / "kitti.bin")
+    ev = config_lib.eval_config()
+    monkeypatch.setattr(inference, "_predict_setup", lambda *a: (predictor.config, ev, predictor))
+    failures = inference.predict_files(predictor.config, tmp_path, str(src), tmp_path / "out")
+    assert len(failures) == 1 and "kitti.bin: no ring (beam) index per point" in failures[0]
+    sem, _ = sk.read_label(tmp_path / "out" / "a.label")
+    np.testing.assert_array_equal(L.remap(sem, L.NUSCENES), want)
+    fit = json.loads((tmp_path / "out" / "settings.json").read_text())
+    assert fit["rows"] == "ring" and fit["fit"]["a"]["clamped"] == 0
+
+
+def test_workdirs_record_the_rows_they_trained_with(trained_run, tmp_path, caplog):
+    cfg, workdir, _ = trained_run
+    saved = json.loads((workdir / "config.json").read_text())
+    assert saved["data"]["rows"] == "elevation"  # resolved, not "dataset"
+    # a nuScenes workdir written before data.rows existed was trained by elevation
+    del saved["data"]["rows"]
+    saved["data"].update(dataset="nuscenes", height=32)
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "config.json").write_text(json.dumps(saved))
+    cli = ml_collections.ConfigDict(saved)
+    cli.data.rows = "dataset"
+    assert inference.resolve_config(cli, old).data.rows == "elevation"
+    cli.data.rows = "ring"
+    with caplog.at_level(logging.WARNING, logger="rangeformer_jax"):
+        assert inference.resolve_config(cli, old).data.rows == "ring"
+    assert "data.rows='ring' differs from the training run's 'elevation'" in caplog.text

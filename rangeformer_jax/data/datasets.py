@@ -2,13 +2,14 @@
 
     ds = datasets.get(config.data.dataset)      # semantic_kitti, scribble_kitti, nuscenes, ...
     records = ds.scan_records(config.data, "val")
-    scan = ds.load(records[0])                  # {points (N,4), semantic, instance, raw}
+    scan = ds.load(records[0])                  # {points (N,4), ring, semantic, instance, raw}
     ds.write_prediction(out_dir, split_name, records[0], semantic, instance)
 
 A `Dataset` holds the label set, the input normalisation statistics, the vertical field
-of view of its sensor, the RangePaste tail classes (paper §3.2), its index and reader,
-and its benchmark submission writer. Code outside this module never compares a dataset
-name with a string: it asks the registry.
+of view of its sensor, whether its files hold each point's ring (beam) index and how
+its range images place rows by default (`data.rows`), the RangePaste tail classes (paper
+§3.2), its index and reader, and its benchmark submission writer. Code outside this
+module never compares a dataset name with a string: it asks the registry.
 """
 
 from __future__ import annotations
@@ -64,6 +65,12 @@ class Dataset:
     _write: Callable  # (out_dir, split_name, record, semantic, instance, label_set) -> path
     _finish: Callable | None = None  # (out_dir, split_name, panoptic) after the last scan
     generated: bool = False  # an empty data.root means: generate the scenes (synthetic)
+    # Beams of the sensor when the files hold each point's ring index (nuScenes: 32), else
+    # None; rows by ring need an image of that many rows.
+    beams: int | None = None
+    # Rows placed by "elevation" (Eq. 1) or "ring" unless data.rows says otherwise; chosen
+    # by measurement (BENCHMARKS.md, rows).
+    rows: str = "elevation"
 
     def scan_records(self, data, split, require_labels: bool = False) -> list:
         """The split's scan index (reader records, sorted)."""
@@ -79,13 +86,15 @@ class Dataset:
         return self._index(data, spec, frames, train, require_labels)
 
     def load(self, record) -> dict:
-        """{points (N,4) x, y, z, intensity in [0, 1]; semantic (N,) train ids or None;
-        instance (N,) or None; raw (N,) raw semantic ids or None}."""
-        return self._load(record)
+        """{points (N,4) x, y, z, intensity in [0, 1]; ring (N,) int32 beam index, or None
+        where the files hold none; semantic (N,) train ids or None; instance (N,) or None;
+        raw (N,) raw semantic ids or None}."""
+        return {"ring": None, **self._load(record)}
 
-    def read_points(self, record) -> np.ndarray:
-        """(N, 4) points of a record, labels not read (prediction)."""
-        return self._load(dataclasses.replace(record, **_no_labels(record)))["points"]
+    def read_points(self, record) -> tuple[np.ndarray, np.ndarray | None]:
+        """((N, 4) points, (N,) ring or None) of a record, labels not read (prediction)."""
+        scan = self.load(dataclasses.replace(record, **_no_labels(record)))
+        return scan["points"], scan["ring"]
 
     def scan_name(self, record) -> str:
         return getattr(record, "token", None) or f"{record.sequence}_{record.frame}"
@@ -176,6 +185,8 @@ DATASETS: dict[str, Dataset] = {
         _load=nu.load_record,
         _write=_nuscenes_write,
         _finish=_nuscenes_finish,
+        beams=32,
+        rows="ring",
     ),  # fmt: skip
 }
 
@@ -204,6 +215,43 @@ def normalization(data) -> tuple[np.ndarray, np.ndarray]:
             f"config.data.normalization={name!r}: 'dataset' or one of {sorted(NORMALIZATIONS)}"
         )
     return NORMALIZATIONS[name]
+
+
+def rows(data) -> str:
+    """How the range images of a `data` group place rows: "elevation" or "ring"
+    (`projection.ROWS`). `data.rows` is "dataset" (the registry's choice for data.dataset)
+    or one of those. ValueError for another value, for "ring" on a dataset whose files hold
+    no ring index, and for an image height other than its beam count."""
+    name = str(data.get("rows") or "dataset")
+    ds = get(data.dataset)
+    if name == "dataset":
+        name = ds.rows
+    if name not in projection.ROWS:
+        raise ValueError(f"config.data.rows={name!r}: 'dataset' or one of {list(projection.ROWS)}")
+    if name == "ring":
+        if ds.beams is None:
+            raise ValueError(
+                f"config.data.rows='ring': the files of dataset {ds.name!r} hold no ring "
+                "(beam) index per point; use data.rows='elevation'"
+            )
+        if int(data.height) != ds.beams:
+            raise ValueError(
+                f"config.data.rows='ring' gives each of {ds.name}'s {ds.beams} beams one row: "
+                f"data.height must be {ds.beams}, got {data.height} (or data.rows='elevation')"
+            )
+    return name
+
+
+def require_ring(ring, source) -> np.ndarray:
+    """`ring` (a scan's (N,) beam indices), or a DataError naming `source` when it is None:
+    rows by ring need one per point."""
+    if ring is None:
+        raise DataError(
+            f"{source}: no ring (beam) index per point, and data.rows='ring' places the rows "
+            "by it (nuScenes .pcd.bin files hold one; Predictor.predict takes ring=...); or "
+            "set data.rows='elevation'"
+        )
+    return ring
 
 
 def get(name: str) -> Dataset:

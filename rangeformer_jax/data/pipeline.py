@@ -2,8 +2,9 @@
 
 Training record (one scan A):
   read A and a random scan B of the same split -> CommonAug both -> rasterize both (full W,
-  or with STR one random azimuth view z of W/Z columns, the same z for A and B) ->
-  RangeAug (Mix, Paste, Union, Shift) -> normalise -> (panoptic targets).
+  or with STR one random azimuth view z of W/Z columns, the same z for A and B; rows by
+  elevation or by each point's ring, `data.rows`) -> RangeAug (Mix, Paste, Union, Shift)
+  -> normalise -> (panoptic targets).
 Evaluation record (`eval_record` -> `EvalRecord`, one scan): all Z STR views of each of
   the `num_sub` RangePost sub-clouds, stacked along a leading view axis V = num_sub * Z
   (view index s * Z + z for sub-cloud s and azimuth view z), plus per-point lookups padded
@@ -101,6 +102,7 @@ class _TrainOptions:
     width: int
     fov_up: float
     fov_down: float
+    rows: str
     str_views: int
     augment: bool
     common_aug_probs: tuple
@@ -128,6 +130,7 @@ class _TrainOptions:
             width=int(data.width),
             fov_up=float(data.fov_up),
             fov_down=float(data.fov_down),
+            rows=datasets.rows(data),
             str_views=z,
             augment=bool(data.augment),
             common_aug_probs=augment._check_probs(
@@ -150,18 +153,22 @@ class _TrainOptions:
 
 def _rasterize_pair(opts: _TrainOptions, rec: dict, rng, view: int, source: str) -> dict:
     """CommonAug + rasterize one scan (file `source`) into a pair record (image, label[,
-    instance])."""
+    instance]). With rows by ring, the ring of the points CommonAug keeps places them: its
+    rotation, flips, scaling and jitter move a point, never its beam."""
     pts, sem, inst = rec["points"], rec["semantic"], rec["instance"]
+    ring = datasets.require_ring(rec.get("ring"), source) if opts.rows == "ring" else None
     if opts.augment:
-        pts, sem, inst, _ = augment.common_aug(pts, sem, inst, rng, opts.common_aug_probs)
+        pts, sem, inst, keep = augment.common_aug(pts, sem, inst, rng, opts.common_aug_probs)
+        ring = None if ring is None else np.take(ring, keep)
     args = (opts.height, opts.width)
     if opts.str_views > 1:
         projs, _ = projection.rasterize_views(
-            pts, *args, opts.str_views, opts.fov_up, opts.fov_down, labels=sem, views=[view]
-        )
+            pts, *args, opts.str_views, opts.fov_up, opts.fov_down, labels=sem, views=[view],
+            ring=ring,
+        )  # fmt: skip
         proj = projs[0]
     else:
-        proj = projection.rasterize(pts, *args, opts.fov_up, opts.fov_down, labels=sem)
+        proj = projection.rasterize(pts, *args, opts.fov_up, opts.fov_down, labels=sem, ring=ring)
     out = {"image": proj.image, "label": proj.label}
     if opts.panoptic:
         if inst is None:
@@ -385,12 +392,16 @@ def eval_record(
     num_sub: int = 1,
     str_views: int | None = None,
     panoptic: bool = False,
+    ring: np.ndarray | None = None,
 ) -> EvalRecord:
     """One scan's stacked evaluation record, V = num_sub * str_views (default
     data.str_views) views; `panoptic` adds the instance images and the raw points.
+    `ring` (N,): each point's beam index, which places the rows when data.rows is "ring"
+    (required then, ignored otherwise); every sub-cloud takes its points' rings.
 
-    Also the building block for test-time augmentation: transform `points`, call again.
-    Points that cannot be placed (non-finite, origin) get point_view = -1.
+    Also the building block for test-time augmentation: transform `points`, call again
+    with the same ring. Points that cannot be placed (non-finite, origin) get
+    point_view = -1.
     """
     norm = datasets.normalization(data)
     allocator.tune_allocator()
@@ -401,6 +412,12 @@ def eval_record(
         raise ValueError(f"scan {scan_index} has {n} points, more than data.n_max = {n_max}")
     if semantic is not None and len(semantic) != n:
         raise ValueError(f"semantic has {len(semantic)} labels for {n} points")
+    if datasets.rows(data) != "ring":
+        ring = None
+    elif ring is None:
+        raise ValueError("data.rows='ring': eval_record needs each point's ring (ring=...)")
+    elif len(ring) != n:
+        raise ValueError(f"ring has {len(ring)} entries for {n} points")
     z_views = int(data.str_views if str_views is None else str_views)
     h, w = int(data.height), int(data.width)
     if z_views < 1 or w % z_views:
@@ -434,9 +451,11 @@ def eval_record(
         rec.points[:n] = points[:, :4]
     for s, idx in enumerate(projection.subcloud_indices(n, int(num_sub))):
         sub = points if num_sub == 1 else np.take(points, idx, axis=0)
+        sub_ring = None if ring is None else np.take(ring, idx)
         projs, _ = projection.rasterize_views(
-            sub, h, w, z_views, data.fov_up, data.fov_down, labels=np.take(sem, idx)
-        )
+            sub, h, w, z_views, data.fov_up, data.fov_down, labels=np.take(sem, idx),
+            ring=sub_ring,
+        )  # fmt: skip
         for z, proj in enumerate(projs):
             _fill_view(rec, s * z_views + z, proj, idx, norm, inst_all)
     placed = np.flatnonzero(rec.point_view[:n] >= 0)

@@ -14,6 +14,18 @@ Unlike the peers' `proj_idx > 0`, point 0 is a valid winner.
 Points with a non-finite coordinate or intensity, or at the origin (d = 0), cannot be
 placed: they are dropped, counted in `RangeProjection.num_dropped`, and get
 (v, u) = (-1, -1). Nothing they hold reaches the image, so the image never contains NaN.
+
+Rows by ring (`data.rows = "ring"`): where a scan carries each point's ring (beam) index,
+as nuScenes does, a point's row can be its beam's instead of its elevation's:
+
+    v = H - 1 - ring                                     ring 0 = the bottom beam
+
+which is nuScenes' numbering (on the shared scan the beams' median elevation rises from
+-30.6 degrees at ring 0 to +10.6 at ring 31) and the ROS Velodyne driver's. Every beam
+has its own row, whatever the field of view, so nothing is clamped; the image needs one
+row per beam (H = 32 for nuScenes), and a ring outside 0 .. H-1 is an error. The column
+stays Eq. 1's. With rows by elevation (the default, and `ring=None` everywhere here) the
+projection is LaserScan's, pixel for pixel.
 """
 
 from __future__ import annotations
@@ -29,6 +41,9 @@ NUM_CHANNELS = len(CHANNELS)
 # Sensor configurations (fov in degrees).
 KITTI_FOV = (3.0, -25.0)
 NUSCENES_FOV = (10.0, -30.0)
+
+# How rows are placed (`data.rows`): Eq. 1's elevation, or the point's ring (beam) index.
+ROWS = ("elevation", "ring")
 
 # Per-channel normalisation (x, y, z, depth, intensity) of SemanticKITTI, from the
 # RangeNet++ sensor statistics; existence is left as 0/1.
@@ -97,18 +112,48 @@ def _check_points(points: np.ndarray) -> np.ndarray:
     return points
 
 
+def ring_rows(ring, height: int, num_points: int | None = None) -> np.ndarray:
+    """(N,) int32 row of each point from its ring (beam) index: H - 1 - ring (ring 0 the
+    bottom beam, module docstring). Raises ValueError for a ring that is not a whole number
+    in 0 .. H-1, or a length other than `num_points`."""
+    ring = np.asarray(ring)
+    if ring.ndim != 1 or (num_points is not None and ring.shape[0] != num_points):
+        raise ValueError(f"ring has shape {ring.shape} for {num_points} points")
+    if not (np.issubdtype(ring.dtype, np.integer) or np.issubdtype(ring.dtype, np.floating)):
+        raise ValueError(f"ring must hold beam indices (whole numbers), got {ring.dtype}")
+    r = ring.astype(np.int64)
+    if np.issubdtype(ring.dtype, np.floating) and not np.array_equal(r, ring):
+        raise ValueError("ring must hold beam indices (whole numbers); it holds fractions")
+    if r.size and (r.min() < 0 or r.max() >= height):
+        raise ValueError(
+            f"ring indices {int(r.min())}..{int(r.max())} do not fit an image of {height} "
+            f"rows: rows by ring (data.rows='ring') give each beam one row (ring r in row "
+            f"H-1-r), so data.height must be the sensor's beam count, or use data.rows="
+            "'elevation'"
+        )
+    return (height - 1 - r).astype(np.int32)
+
+
 def spherical_coords(
-    points: np.ndarray, height: int, width: int, fov_up: float, fov_down: float
+    points: np.ndarray,
+    height: int,
+    width: int,
+    fov_up: float,
+    fov_down: float,
+    ring: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Pixel coordinates of every point (paper Eq. 1, LaserScan's float32 operation order).
 
     Args:
       points: (N, >=4) x, y, z, intensity.
+      ring: optional (N,) ring (beam) index of every point: rows by ring (`ring_rows`)
+        instead of by elevation (module docstring).
     Returns:
       v, u: (N,) int32 row and column (-1 for invalid points); depth (N,) float32
       (0 for invalid points); valid (N,) bool.
     """
     points = _check_points(points)
+    ring_v = None if ring is None else ring_rows(ring, height, points.shape[0])
     # Always a copy (z is divided in place below, and `points` may be Fortran-ordered).
     x, y, z, intensity = np.array(points[:, :4].T, dtype=np.float32, order="C")
     with np.errstate(over="ignore", invalid="ignore"):
@@ -131,24 +176,26 @@ def spherical_coords(
     u /= np.float32(-np.pi)
     u += np.float32(1)
     u *= np.float32(0.5 * width)
-    if all_valid:
-        sin_pitch = np.divide(z, depth, out=z)
-    else:
-        sin_pitch = np.divide(z, depth, out=np.zeros_like(z), where=depth > 0)
-    # |z| <= d in float32 unless z * z underflows; clipping keeps asin finite there too.
-    np.clip(sin_pitch, -1, 1, out=sin_pitch)
-    v = np.arcsin(sin_pitch, out=sin_pitch)
-    v += np.float32(fd)
-    v /= np.float32(fov)
-    np.subtract(np.float32(1), v, out=v)
-    v *= np.float32(height)
-    # Truncation equals floor here: u's argument is >= 0, and v's negative values (points
-    # above fov_up) clamp to row 0 either way.
-    u = u.astype(np.int32)
-    v = v.astype(np.int32)
+    u = u.astype(np.int32)  # truncation is floor: u's argument is >= 0
     # u's argument lies in [0, W] (W only at yaw = -pi), so only the top needs clamping.
     np.minimum(u, width - 1, out=u)
-    np.clip(v, 0, height - 1, out=v)
+    if ring_v is not None:
+        v = ring_v
+    else:
+        if all_valid:
+            sin_pitch = np.divide(z, depth, out=z)
+        else:
+            sin_pitch = np.divide(z, depth, out=np.zeros_like(z), where=depth > 0)
+        # |z| <= d in float32 unless z * z underflows; clipping keeps asin finite there too.
+        np.clip(sin_pitch, -1, 1, out=sin_pitch)
+        v = np.arcsin(sin_pitch, out=sin_pitch)
+        v += np.float32(fd)
+        v /= np.float32(fov)
+        np.subtract(np.float32(1), v, out=v)
+        v *= np.float32(height)
+        # Truncation, not floor: v's negative values (above fov_up) clamp to row 0 anyway.
+        v = v.astype(np.int32)
+        np.clip(v, 0, height - 1, out=v)
     if not all_valid:
         u[~valid] = -1
         v[~valid] = -1
@@ -232,19 +279,21 @@ def rasterize(
     fov_up: float = KITTI_FOV[0],
     fov_down: float = KITTI_FOV[1],
     labels: np.ndarray | None = None,
+    ring: np.ndarray | None = None,
 ) -> RangeProjection:
     """Rasterize a scan into an [H, W] range image (closest point wins).
 
     Args:
       points: (N, >=4) float x, y, z, intensity (extra columns ignored).
       height, width: image size.
-      fov_up, fov_down: vertical field of view in degrees.
+      fov_up, fov_down: vertical field of view in degrees (unused with `ring`).
       labels: optional (N,) per-point labels, rasterized to `label`.
+      ring: optional (N,) ring (beam) index per point: rows by ring (module docstring).
     """
     points = _check_points(points)
     if labels is not None and len(labels) != len(points):
         raise ValueError(f"labels has {len(labels)} entries for {len(points)} points")
-    v, u, depth, valid = spherical_coords(points, height, width, fov_up, fov_down)
+    v, u, depth, valid = spherical_coords(points, height, width, fov_up, fov_down, ring)
     return _build(points, v, u, depth, None, height, width, labels, int((~valid).sum()))
 
 
@@ -264,11 +313,13 @@ def rasterize_views(
     fov_down: float = KITTI_FOV[1],
     labels: np.ndarray | None = None,
     views: list[int] | None = None,
+    ring: np.ndarray | None = None,
 ) -> tuple[list[RangeProjection], np.ndarray]:
     """STR (paper §3.3): Z azimuth views of 360°/Z, each an [H, W/Z] image.
 
     Each view keeps the angular resolution of the full W image: its columns are the
     full image's columns z·W/Z ... (z+1)·W/Z − 1. The views partition the valid points.
+    `ring` as in `rasterize`.
 
     Returns:
       projections for `views` (default all Z; `proj_idx` indexes the full input), and
@@ -277,7 +328,7 @@ def rasterize_views(
     points = _check_points(points)
     if labels is not None and len(labels) != len(points):
         raise ValueError(f"labels has {len(labels)} entries for {len(points)} points")
-    v, u, depth, valid = spherical_coords(points, height, width, fov_up, fov_down)
+    v, u, depth, valid = spherical_coords(points, height, width, fov_up, fov_down, ring)
     view = view_of_points(u, width, num_views)
     wz = width // num_views
     dropped = int((~valid).sum())
@@ -304,12 +355,17 @@ FIT_MAX_INTENSITY_Z = 10.0  # the 99th-percentile intensity, in std of the norma
 FIT_RANGE_RATIO = 10.0  # median range against the normalisation's mean depth, either way
 
 
-def sensor_fit(points: np.ndarray, fov_up: float, fov_down: float, mean, std) -> dict:
+def sensor_fit(
+    points: np.ndarray, fov_up: float, fov_down: float, mean, std, ring: np.ndarray | None = None
+) -> dict:
     """How a scan fits a projection and an input normalisation (JSON-able).
 
-    Points above `fov_up` or below `fov_down` are clamped into the top and bottom rows
-    (as LaserScan does), where they pile onto a few pixels the network never saw filled
-    that way: `clamped` counts them. `mean` / `std` [5] are the normalisation of the
+    With rows by elevation, points above `fov_up` or below `fov_down` are clamped into the
+    top and bottom rows (as LaserScan does), where they pile onto a few pixels the network
+    never saw filled that way: `clamped` counts them. With rows by ring (`ring` given, the
+    (N,) beam index) every point has its beam's row, so none is clamped (`rows` says which;
+    a ring that has no row is an error of the projection itself, `ring_rows`).
+    `mean` / `std` [5] are the normalisation of the
     channels x, y, z, depth, intensity (`datasets.normalization`); the intensity's 99th
     percentile is given in its standard deviations (`intensity_z`), the median range
     against the mean depth (`range_ratio`).
@@ -321,11 +377,11 @@ def sensor_fit(points: np.ndarray, fov_up: float, fov_down: float, mean, std) ->
         depth = np.sqrt(np.einsum("ij,ij->i", xyz, xyz))
         ok = np.isfinite(depth) & np.isfinite(intensity) & (depth > 0)
     d, z, it = depth[ok], xyz[ok, 2], intensity[ok]
-    out = {"points": n, "placed": int(ok.sum())}
+    out = {"points": n, "placed": int(ok.sum()), "rows": "elevation" if ring is None else "ring"}
     if d.size == 0:
         return {**out, "clamped": 0, "outside_fraction": 0.0}
     elev = np.degrees(np.arcsin(np.clip(z / d, -1.0, 1.0)))
-    clamped = int(((elev > fov_up) | (elev < fov_down)).sum())
+    clamped = 0 if ring is not None else int(((elev > fov_up) | (elev < fov_down)).sum())
     p99 = float(np.percentile(it, 99))
     return {
         **out,

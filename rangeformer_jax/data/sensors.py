@@ -2,6 +2,10 @@
 
     python -m rangeformer_jax.data.sensors /data/my_scans      # field of view, beams seen
 
+Files that hold each point's ring (beam) index (nuScenes .pcd.bin) can place rows by it
+instead (`data.rows = "ring"`, data/projection.py): one row per beam, ring 0 at the
+bottom, whatever the field of view; the estimate says which end ring 0 is.
+
 A preset sets the vertical field of view of the range projection (`data.fov_up`,
 `data.fov_down`) and the full scale of the raw intensity that point files (KITTI-style
 `.bin`, `.npy`) hold, which predict mode divides by to reach the trained 0-1 range. The
@@ -89,8 +93,12 @@ def estimate(scans) -> dict:
     """The vertical field of view and beam count seen in scans: (points (N, >=3), ring (N,)
     or None) pairs. The field of view is the elevation range (0.1 and 99.9 percentiles, so
     that a few stray returns do not set it). Beams: distinct ring ids where the files hold
-    them (nuScenes), else the rings of the file order (`beams_in_file_order`)."""
+    them (nuScenes), else the rings of the file order (`beams_in_file_order`). With ring
+    ids, also `rings` (the largest id + 1: the image height rows by ring need) and
+    `ring_zero`: "bottom" or "top", the end whose beam ring 0 is (by the median elevation
+    of the lowest and the highest id; rows by ring expect "bottom")."""
     elev, beams, how = [], 0, "none"
+    rings, ring_elev, top_id = [], [], -1
     for pts, ring in scans:
         p = np.asarray(pts, np.float64)[:, :3]
         d = np.linalg.norm(p, axis=1)
@@ -98,16 +106,26 @@ def estimate(scans) -> dict:
         elev.append(np.degrees(np.arcsin(p[ok, 2] / d[ok])))
         if ring is not None:
             beams, how = max(beams, int(np.unique(ring).size)), "ring ids"
+            rings.append(np.asarray(ring)[ok].astype(np.int64))
+            top_id = max(top_id, int(np.max(ring, initial=-1)))
+            ring_elev.append(elev[-1])
         elif how != "ring ids":
             beams, how = max(beams, beams_in_file_order(pts)), "azimuth turns in file order"
     e = np.concatenate(elev) if elev else np.zeros(0)
     if e.size == 0:
         raise ValueError("no finite points")
     lo, hi = np.percentile(e, [0.1, 99.9])
-    return {
+    out = {
         "scans": len(elev), "points": int(e.size), "fov_up": round(float(hi), 2),
         "fov_down": round(float(lo), 2), "beams": beams, "beams_from": how,
     }  # fmt: skip
+    r = np.concatenate(rings) if rings else np.zeros(0, np.int64)
+    if r.size:
+        re_ = np.concatenate(ring_elev)
+        first, last = np.median(re_[r == r.min()]), np.median(re_[r == r.max()])
+        out["rings"] = top_id + 1
+        out["ring_zero"] = "bottom" if first < last else "top"
+    return out
 
 
 def main(argv=None) -> int:
@@ -132,6 +150,17 @@ def main(argv=None) -> int:
         f"{near.fov_up:g}): --config.data.sensor={near.name}, or set --config.data.fov_up="
         f"{est['fov_up']:g} --config.data.fov_down={est['fov_down']:g}"
     )
+    if "rings" in est:
+        if est["ring_zero"] == "bottom":
+            print(
+                f"ring ids 0-{est['rings'] - 1}, ring 0 the bottom beam: --config.data.rows=ring "
+                f"gives each beam one row (a model of height {est['rings']})"
+            )
+        else:
+            print(
+                "ring 0 is the top beam: --config.data.rows=ring expects ring 0 at the bottom "
+                "(nuScenes' numbering); renumber the rings as (beams - 1 - ring) first"
+            )
     return 0
 
 
