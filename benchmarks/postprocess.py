@@ -44,12 +44,16 @@ C = L.SEMANTIC_KITTI.num_classes
 METHODS = ("none", "knn", "knn (all points)", "nla", "rangepost", "rangepost+knn")
 
 
-def oracle_predict(points, gt, width, method):
-    depth = P.spherical_coords(points, 64, width, *P.KITTI_FOV)[2]
+def oracle_predict(points, gt, width, method, height=64, fov=P.KITTI_FOV, ring=None):
+    """Per-point labels of an oracle "model" (the rasterized ground truth of each image it
+    is fed) after post-processing `method`, at height x width with vertical field of view
+    `fov`, or with rows by ring when `ring` (N,) is given."""
+    depth = P.spherical_coords(points, height, width, *fov)[2]
     subs = P.subcloud_indices(len(points), 3 if method.startswith("rangepost") else 1)
     out = np.zeros(len(points), np.int32)
     for idx in subs:
-        proj = P.rasterize(points[idx], 64, width, labels=gt[idx])
+        sub_ring = None if ring is None else ring[idx]
+        proj = P.rasterize(points[idx], height, width, *fov, labels=gt[idx], ring=sub_ring)
         img, d, dimg = proj.label, depth[idx], proj.image[..., 3]  # oracle = gt raster
         if method in ("none", "rangepost"):
             out[idx] = np.where(proj.in_view, img[proj.v, proj.u], 0)  # each point's pixel
@@ -69,16 +73,19 @@ def oracle_predict(points, gt, width, method):
     return out
 
 
+def oracle_miou(scans, width, method, height=64, fov=P.KITTI_FOV, rings=None) -> float:
+    """Point-level mIoU % (classes present) of `oracle_predict` over scans [(points, train
+    labels, ...)], with rows by ring where `rings` gives each scan's (N,) ring."""
+    cm = np.zeros((C, C), np.int64)
+    for i, (pts, gt, *_) in enumerate(scans):
+        ring = None if rings is None else rings[i]
+        pred = oracle_predict(pts, gt, width, method, height, fov, ring)
+        cm += np.bincount(gt * C + pred, minlength=C * C).reshape(C, C)
+    return 100 * float(metrics.miou_present(cm))
+
+
 def ablation(scans):
-    rows = {}
-    for width in (512, 2048):
-        for m in METHODS:
-            cm = np.zeros((C, C), np.int64)
-            for pts, gt, _ in scans:
-                cm += np.bincount(
-                    gt * C + oracle_predict(pts, gt, width, m), minlength=C * C
-                ).reshape(C, C)
-            rows[width, m] = 100 * float(metrics.miou_present(cm))
+    rows = {(w, m): oracle_miou(scans, w, m) for w in (512, 2048) for m in METHODS}
     lines = ["| post-processing (oracle) | 64×512 | 64×2048 |", "|---|---|---|"]
     lines += [f"| {m} | {rows[512, m]:.2f} | {rows[2048, m]:.2f} |" for m in METHODS]
     ok = all(

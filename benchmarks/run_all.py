@@ -109,6 +109,19 @@ BENCHES = (
         "Paper (post-processing figure): RangePost > NLA > kNN > none, RangePost + kNN best.",
     ),
     Bench(
+        "rows",
+        "nuScenes rows: by ring or by elevation (counts, model-free)",
+        ("--scans", "8"),
+        ("--scans", "2", "--widths", "1920"),
+        "Counts, not timings. nuScenes files carry each point's ring (beam) index; "
+        '`data.rows = "ring"` puts ring r in row H-1-r, "elevation" uses Eq. 1 (the config\'s '
+        "field of view, +10 to -30 degrees, and the HDL-32E preset's, +10.67 to -30.67). On "
+        "the real nuScenes scan and on synthetic nuScenes-mode scans: points clamped into the "
+        "edge rows, points that keep their own pixel, occupancy; on the synthetic scans also "
+        "the oracle post-processing table of the postprocess section. The nuScenes default "
+        "(data/datasets.py: rows) is checked against these numbers (target line).",
+    ),
+    Bench(
         "model",
         "Model speed and train-step memory",
         (),
