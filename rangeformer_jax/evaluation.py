@@ -147,8 +147,9 @@ def evaluate(
             found.append((i, "unlabelled", None))
             continue
         res = predictor.predict(
-            scan["points"], scan["semantic"], scan["instance"], source=str(rec.scan_path)
-        )
+            scan["points"], scan["semantic"], scan["instance"], source=str(rec.scan_path),
+            ring=scan["ring"],
+        )  # fmt: skip
         one = _Scores(ds.label_set, predictor.panoptic)
         one.add(res, scan["semantic"], scan["instance"], scan.get("raw"))
         fit = None if res.fit is None else inference.fit_summary(res.fit)
@@ -156,7 +157,7 @@ def evaluate(
         if viz_dir is not None and i < max_visualize:
             inference.save_pictures(
                 viz_dir, ds.scan_name(rec), scan["points"], res.labels, scan["semantic"],
-                predictor.config, ds.label_set,
+                predictor.config, ds.label_set, scan["ring"],
             )  # fmt: skip
     bar.close()
     scores = _Scores(ds.label_set, predictor.panoptic)
@@ -218,7 +219,7 @@ def _result(scores: _Scores, predictor, label_set, name, n_scans, n_unlabelled, 
     res["settings"] = {
         "split": name,
         "step": None if step is None else int(step),
-        **predictor.defaults.settings(),
+        **predictor.settings(),
     }
     res["table"] = table
     return res
