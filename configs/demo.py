@@ -1,6 +1,11 @@
 r"""The embedded default: synthetic LiDAR scenes, tiny model, CPU, no download.
 
     python launch.py --config=configs/demo.py --workdir=/tmp/demo
+    # two processes of 2 CPU devices each, on this machine (tests/test_multiprocess.py):
+    for i in 0 1; do XLA_FLAGS=--xla_force_host_platform_device_count=2 python launch.py \
+      --config=configs/demo.py:test --workdir=/tmp/two --config.optim.batch_size=4 \
+      --config.mesh.distributed=True --config.mesh.coordinator_address=127.0.0.1:12355 \
+      --config.mesh.num_processes=2 --config.mesh.process_id=$i & done; wait
 
 Generates SemanticKITTI-format synthetic scans into WORKDIR/synthetic (sequence 00 to
 train, 01 to validate; rangeformer_jax/data/synthetic/), then trains the tiny model at

@@ -5,6 +5,11 @@ r"""RangeFormer on SemanticKITTI (paper §4): 64x2048, full-width training.
     python launch.py --config=configs/kitti.py:tiny --workdir=/tmp/kitti_tiny
     python launch.py --config=configs/kitti.py:pretrained=/models/segformer-b2-cityscapes \
         --workdir=/tmp/kitti_pretrained --config.data.root=/data/semantickitti
+    # N hosts (SLURM / TPU pods detected; else JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES,
+    # JAX_PROCESS_ID or --config.mesh.coordinator_address=...): on every host, a shared
+    # workdir; README "Several processes (hosts)"
+    srun --nodes=4 python launch.py --config=configs/kitti.py --workdir=/shared/kitti \
+        --config.data.root=/data/semantickitti --config.mesh.distributed=True
 
 Arguments (`configs/kitti.py:variant=tiny,sample=True`):
   network: rangeformer (default) | fidnet | cenet (the paper's Table 1 "w/ STR" rows with
