@@ -2,7 +2,7 @@
 
 Layers, lowest first (an import may only go to the same layer or a lower one):
   data -> models -> config -> losses / metrics / postprocess / viz / checkpoint /
-  pretrained -> inference / evaluation / export -> train -> released.
+  pretrained / distributed -> inference / evaluation / export -> train -> released.
 Lazy imports inside functions count like top-level ones.
 """
 
@@ -31,6 +31,7 @@ LAYERS = {
     "rangeformer_jax.viz": 3,
     "rangeformer_jax.checkpoint": 3,
     "rangeformer_jax.pretrained": 3,
+    "rangeformer_jax.distributed": 3,
     "rangeformer_jax.inference": 4,
     "rangeformer_jax.evaluation": 4,
     "rangeformer_jax.export": 4,

@@ -178,9 +178,10 @@ def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(
     runs, synthetic_root, tmp_path
 ):
     """One process's checkpoint resumed by two; process 1 frozen then killed while the
-    step-4 checkpoint is still being written: process 0 stops, non-zero, naming it, within
-    the heartbeat timeout; the restart ignores the half-written checkpoint and ends as the
-    uninterrupted run."""
+    step-4 checkpoint is still being written (checked to be unfinished: orbax's temporary
+    directory): process 0 stops, non-zero, naming it, within the heartbeat timeout; the
+    restart ignores the half-written checkpoint, resumes from the last complete one and
+    ends with exactly the losses and weights of the uninterrupted run."""
     two, one, _ = runs
     work = _resumable_copy(one, tmp_path / "killed", 2)
     procs = _start(2, synthetic_root, work)
