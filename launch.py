@@ -11,11 +11,16 @@ r"""Entry point: train, evaluate or predict with a config.
         --input='/data/my_scans/*.bin' --output_dir=/tmp/labels
     python launch.py --config=configs/released.py:cenet --workdir=/tmp/cenet --mode=import \
         --input=/models/SENet_valid_best
+    python launch.py --config=configs/kitti.py --workdir=/tmp/kitti --mode=export \
+        --format=onnx --output_dir=/tmp/deploy
 
 eval / predict take the model from WORKDIR/config.json and the data, eval and inference
 groups from --config (a data root that does not exist falls back to the training run's);
 --split defaults to the validation split. Both print the settings they used. import makes
-a workdir of a FIDNet / CENet checkpoint (rangeformer_jax/released.py).
+a workdir of a FIDNet / CENet checkpoint (rangeformer_jax/released.py). export writes the
+workdir's forward as OUTPUT_DIR/model.onnx (--format=onnx: the onnx extra, checked in
+onnxruntime before it is written off) or model.jaxexport (--format=stablehlo), with a
+.json sidecar (rangeformer_jax/export.py).
 
 Expected errors (a bad config value or key, a missing dataset or workdir) print one line
 on stderr and exit with status 2; --verbose (or RANGEFORMER_VERBOSE=1) shows the
@@ -36,8 +41,13 @@ config_flags.DEFINE_config_file(
     "config", None, "Config file (configs/*.py[:arguments]).", lock_config=True
 )
 flags.DEFINE_string("workdir", None, "Directory for checkpoints, metrics and logs.")
-flags.DEFINE_enum("mode", "train", ["train", "eval", "predict", "import"], "What to do.")
-flags.DEFINE_string("output_dir", None, "predict: where the submission files go.")
+flags.DEFINE_enum("mode", "train", ["train", "eval", "predict", "import", "export"], "What to do.")
+flags.DEFINE_string("output_dir", None, "predict: where the label files go; export: the files.")
+flags.DEFINE_enum("format", "onnx", ["onnx", "stablehlo"], "export: ONNX or jax.export StableHLO.")
+flags.DEFINE_integer(
+    "batch", None, "export: a fixed batch size (default: ONNX dynamic, StableHLO 1).", lower_bound=1
+)
+flags.DEFINE_integer("opset", None, "export: the ONNX opset (default: export.ONNX_OPSET).")
 flags.DEFINE_string("split", None, "eval/predict: split to run on (default: the val split).")
 flags.DEFINE_string(
     "input",
@@ -108,12 +118,14 @@ def main(argv):
     logging.getLogger("rangeformer_jax").setLevel(logging.INFO)
     from rangeformer_jax.config import ConfigError
     from rangeformer_jax.data.semantic_kitti import DataError
+    from rangeformer_jax.export import ExportError
     from rangeformer_jax.inference import SensorFitError
     from rangeformer_jax.pretrained import WeightsError
 
+    expected = (ConfigError, DataError, WeightsError, SensorFitError, ExportError)
     try:
         return run(FLAGS)
-    except (ConfigError, DataError, WeightsError, SensorFitError, FileNotFoundError) as e:
+    except (*expected, FileNotFoundError) as e:
         if _verbose():
             raise
         _fail(str(e))
@@ -133,6 +145,16 @@ def run(f) -> int:
 
         info = released.import_checkpoint(f.config, f.input, f.workdir)
         print(f"{f.workdir}: {info['network']} from {info['source']} (epoch {info['epoch']})")
+        return 0
+    if f.mode == "export":
+        if not f.output_dir:
+            raise app.UsageError("--mode=export needs --output_dir")
+        from rangeformer_jax import export
+
+        path = export.export_workdir(
+            f.workdir, f.output_dir, f.format, batch=f.batch, opset=f.opset
+        )
+        print(f"{path}: {export.describe(path)}")
         return 0
     cli_keys = set(config_flags.get_override_values(FLAGS["config"]))
     if f.mode == "eval":

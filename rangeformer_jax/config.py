@@ -243,8 +243,15 @@ def inference_config() -> ml_collections.ConfigDict:
     c.votes_per_batch = 1  # TTA votes stacked in one forward call (batch = V * this)
     c.point_bucket = 16384  # per-point arrays are padded to a multiple of this
     # Compute-dtype policy of the forward (models/options.py: float32, bfloat16,
-    # bfloat16_matmul, cpu_auto); None = model.dtype, as trained.
+    # bfloat16_matmul, cpu_auto); None = model.dtype, as trained. The xla backend's only.
     c.dtype = config_dict.placeholder(str)
+    # What runs the forward: "xla" (the jitted JAX forward) or "onnxruntime" (the float32
+    # ONNX export of it, export.onnx_model, on onnxruntime's CPU provider; the onnx extra).
+    c.backend = "xla"
+    # XLA's CPU library fusions for the xla backend's forward on a CPU (models/options.py
+    # CPU_FUSIONS: xla, xnnpack, ynnpack, onednn); None = options.CPU_FUSION_DEFAULT, the
+    # cpu_inference benchmark's choice (BENCHMARKS.md).
+    c.cpu_fusion = config_dict.placeholder(str)
     return c
 
 

@@ -1,23 +1,51 @@
-"""Deployment: `jax.export` of the jitted inference forward to a serialized StableHLO file
-(what users ask for instead of ONNX / TensorRT from PyTorch).
+"""Deployment: the inference forward as an ONNX model (onnxruntime, TensorRT) or as a
+serialized StableHLO program (`jax.export`).
+
+    path = export.export_onnx(model, params, batch_stats, (64, 2048, 6), "rf.onnx",
+                              data_config=config.data)
+    session = onnxruntime.InferenceSession(str(path))        # no JAX needed
+    logits = session.run(["logits"], {"images": images})[0]  # [B, 64, 2048, C]
 
     path = export.export_forward(model, params, batch_stats, (3, 64, 2048, 6), "rf.jaxexport",
                                  data_config=config.data)
     fn = export.load_exported("rf.jaxexport")       # no model code needed
     out = fn(images)                                 # {"logits": [3, 64, 2048, C], ...}
 
-The parameters are baked into the program as constants by default, so the file is
-self-contained (about 4 bytes per parameter: ~115 MB for the base model); with
-`bake_params=False` the program takes `(params, batch_stats, images)` and the weights
-travel separately. The shape (batch, H, W, 6) is fixed at export. A JSON sidecar
-`<path>.json` records the input shape, the output names, the class names, that class 0
-is the ignore class (mask its logit before the argmax, as `inference.Predictor` does)
-and, given the data config, how to build the input (projection, channel order, mean/std).
+Both hold the network's forward from range images to per-pixel outputs, in float32, with
+the weights inside the file. What is left out is not a JAX program: the projection of a
+scan into range images and the post-processing (RangePost's sub-clouds, kNN / NLA, TTA,
+panoptic grouping) are numpy code in `data/` and `postprocess.py`, which a deployment
+runs on the host, as the range-view deployments do (RangeNet++'s, FRNet's). A JSON
+sidecar `<path>.json` records the input shape, the output names, the class names, that
+class 0 is the ignore class (mask its logit before the argmax, as `inference.Predictor`
+does) and, given the data config, how to build the input (projection, channel order,
+mean/std).
+
+ONNX (`export_onnx`, the `onnx` extra: jax2onnx and onnxruntime): the forward is traced
+with the plain forms of `models.numerics` (`numerics.plain_forms`: unchunked MatMul-Softmax
+attention, grouped Conv, Resize), which every ONNX runtime has kernels for; the forms our
+XLA forward uses do not convert or do not load (the attention's per-platform choice
+`lax.platform_dependent` has no ONNX form, the CPU attention's chunk loop becomes a Loop
+that onnxruntime's type inference rejects, and the upsampling's edge padding a Concat its
+shape inference rejects). The batch axis is dynamic (input ``images [B, H, W, 6]``), H and
+W are fixed at export (the attention's key/value grids and the upsampling factors are
+built from them); opset :data:`ONNX_OPSET` unless asked otherwise. `export_onnx` runs the
+written file in onnxruntime against the jitted forward before it returns
+(:data:`ONNX_TOLERANCE`).
+
+StableHLO (`export_forward`): the parameters are baked into the program as constants by
+default, so the file is self-contained (about 4 bytes per parameter: ~115 MB for the base
+model); with `bake_params=False` the program takes `(params, batch_stats, images)` and the
+weights travel separately. The shape (batch, H, W, 6) is fixed at export. It runs with
+JAX alone (`load_exported`).
 """
 
 from __future__ import annotations
 
+import importlib.metadata
+import importlib.util
 import json
+import logging
 import os
 import pathlib
 from collections.abc import Callable, Sequence
@@ -28,9 +56,20 @@ import jax.numpy as jnp
 import numpy as np
 
 from rangeformer_jax.data.labels import IGNORE_ID
-from rangeformer_jax.models import cpu_kernels
+from rangeformer_jax.models import cpu_kernels, numerics
 
 FORMAT = "rangeformer-jax-export/1"
+ONNX_FORMAT = "rangeformer-jax-onnx/1"
+# Opset 17 (LayerNormalization's): read by TensorRT 8.6 and later and onnxruntime 1.14 and
+# later; nothing in the networks needs a newer operator.
+ONNX_OPSET = 17
+# |onnxruntime - jitted forward| allowed, relative to max(1, max |output|): float32
+# rounding of different but equivalent operator orders.
+ONNX_TOLERANCE = 1e-4
+ONNX_INPUT = "images"
+# How to install what export_onnx needs. jax2onnx 0.17.1 pins orbax-checkpoint < 0.11.37
+# for its examples alone (nothing it imports needs orbax), which would downgrade ours.
+ONNX_INSTALL = "pip install -e '.[onnx]' && pip install --no-deps jax2onnx==0.17.1"
 
 
 def _forward_fn(model, params=None, batch_stats=None):
@@ -71,6 +110,26 @@ def preprocessing_metadata(data) -> dict[str, Any]:
         "mean": [float(x) for x in mean],
         "std": [float(x) for x in std],
     }
+
+
+def _write_atomic(path: pathlib.Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def _write_metadata(path: pathlib.Path, meta: dict, class_names, data_config) -> None:
+    """`<path>.json`: `meta` plus what every export records (class names, the ignore
+    class, how to build the input)."""
+    meta = {
+        **meta,
+        "class_names": list(class_names) if class_names is not None else None,
+        "ignore_class_id": IGNORE_ID,
+    }
+    if data_config is not None:
+        meta["preprocessing"] = preprocessing_metadata(data_config)
+    pathlib.Path(str(path) + ".json").write_text(json.dumps(meta, indent=2))
 
 
 def export_forward(
@@ -118,10 +177,7 @@ def export_forward(
     with cpu_kernels.disabled():
         exported = jax.export.export(jax.jit(fn), **kw)(*args)
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(exported.serialize())
-    os.replace(tmp, path)
+    _write_atomic(path, exported.serialize())
     out_shapes = {
         k: list(v.shape) for k, v in exported.out_tree.unflatten(exported.out_avals).items()
     }
@@ -131,12 +187,8 @@ def export_forward(
         "baked_params": bool(bake_params),
         "outputs": out_shapes,
         "platforms": list(exported.platforms),
-        "class_names": list(class_names) if class_names is not None else None,
-        "ignore_class_id": IGNORE_ID,
     }
-    if data_config is not None:
-        meta["preprocessing"] = preprocessing_metadata(data_config)
-    pathlib.Path(str(path) + ".json").write_text(json.dumps(meta, indent=2))
+    _write_metadata(path, meta, class_names, data_config)
     return path
 
 
@@ -179,3 +231,252 @@ def load_exported(path: str | os.PathLike) -> Callable[..., dict[str, jax.Array]
     meta_path = pathlib.Path(str(path) + ".json")
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
     return ExportedForward(exported, meta)
+
+
+# ----------------------------------------------------------------------------- ONNX
+
+
+class ExportError(ValueError):
+    """An export that cannot be made here (a missing package), or whose file does not
+    compute what the model does."""
+
+
+def onnx_missing() -> str | None:
+    """Why `export_onnx` cannot run here (a missing package and how to install it), or
+    None when it can."""
+    for module in ("jax2onnx", "onnx", "onnxruntime"):
+        if importlib.util.find_spec(module) is None:
+            return f"{module} is not installed ({ONNX_INSTALL})"
+    return None
+
+
+def _require_onnx() -> None:
+    why = onnx_missing()
+    if why is not None:
+        raise ExportError(f"ONNX export: {why}")
+
+
+def deployable(model):
+    """`model` as it is exported: float32 compute (the bfloat16 policies are this
+    package's CPU and accelerator settings; a runtime makes its own reduced-precision
+    engine from the float32 graph), without remat or query chunks (training-memory
+    settings). Same parameters."""
+    fields = model.__dataclass_fields__
+    changes = {"dtype": jnp.float32, "matmul_dtype": None, "remat": False, "query_chunk": None}
+    return model.clone(**{k: v for k, v in changes.items() if k in fields})
+
+
+def output_names(model) -> tuple[str, ...]:
+    """The exported outputs, in order: logits, and heatmap and offset for a panoptic model."""
+    return ("logits", "heatmap", "offset") if getattr(model, "panoptic", False) else ("logits",)
+
+
+def function_to_onnx(
+    fn: Callable, input_shape: Sequence[int | None], names: Sequence[str], *,
+    opset: int = ONNX_OPSET, model_name: str = "rangeformer_jax",
+):  # fmt: skip
+    """`onnx.ModelProto` of ``fn(images) -> tuple of arrays`` (one float32 input
+    :data:`ONNX_INPUT` of `input_shape`, None for the dynamic batch axis "B"; outputs
+    named `names`), traced by jax2onnx with the plain forms of `models.numerics` and
+    without this package's CPU kernels."""
+    _require_onnx()
+    from jax2onnx import to_onnx
+
+    spec = tuple("B" if d is None else int(d) for d in input_shape)
+    # onnx_ir warns once per shape operand of a Reshape whose dtype it leaves unset (the
+    # file is valid and runs: the check below); quiet only while converting.
+    serde = logging.getLogger("onnx_ir.serde")
+    level = serde.level
+    serde.setLevel(logging.ERROR)
+    try:
+        with cpu_kernels.disabled(), numerics.plain_forms():
+            return to_onnx(
+                fn, [spec], model_name=model_name, opset=int(opset),
+                input_names=[ONNX_INPUT], output_names=list(names),
+            )  # fmt: skip
+    finally:
+        serde.setLevel(level)
+
+
+def onnx_model(
+    model, params, batch_stats, image_shape: Sequence[int], *, batch: int | None = None,
+    opset: int = ONNX_OPSET,
+):  # fmt: skip
+    """`onnx.ModelProto` of the inference forward (eval mode, weights as initializers) for
+    images ``[batch, H, W, C]``, ``image_shape = (H, W, C)``; ``batch=None``: dynamic."""
+    if len(image_shape) != 3 or min(image_shape) < 1:
+        raise ValueError(f"ONNX export: image_shape must be (H, W, C) > 0, got {image_shape}")
+    m = deployable(model)
+    variables = {
+        "params": jax.device_get(params),
+        "batch_stats": jax.device_get(batch_stats if batch_stats is not None else {}),
+    }
+    names = output_names(model)
+
+    def fn(images):
+        out = m.apply(variables, images, train=False)
+        return tuple(out[k] for k in names)
+
+    return function_to_onnx(
+        fn, (batch, *image_shape), names, opset=opset, model_name=type(model).__name__
+    )
+
+
+def onnx_session(model_or_path, threads: int | None = None):
+    """An onnxruntime CPU `InferenceSession` of an `onnx.ModelProto` or a file;
+    `threads`: its intra-op threads (default: onnxruntime's, one per core)."""
+    _require_onnx()
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    if threads:
+        opts.intra_op_num_threads = int(threads)
+    src = model_or_path
+    src = src.SerializeToString() if hasattr(src, "SerializeToString") else str(src)
+    return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
+
+
+def run_onnx(session, images) -> dict[str, np.ndarray]:
+    """{output name: array} of an onnxruntime session on float32 images [B, H, W, C]."""
+    images = np.ascontiguousarray(images, np.float32)
+    names = [o.name for o in session.get_outputs()]
+    return dict(zip(names, session.run(names, {ONNX_INPUT: images}), strict=True))
+
+
+def onnx_difference(got: dict, want: dict) -> float:
+    """Largest |got - want| over the outputs `got` has, relative to max(1, max |want|)
+    (the measure :data:`ONNX_TOLERANCE` bounds)."""
+    worst = 0.0
+    for k, g in got.items():
+        w = np.asarray(want[k], np.float32)
+        scale = max(1.0, float(np.max(np.abs(w))))
+        worst = max(worst, float(np.max(np.abs(np.asarray(g) - w))) / scale)
+    return worst
+
+
+def check_images(shape: Sequence[int], seed: int = 0) -> np.ndarray:
+    """Deterministic check input [B, H, W, 6]: standard normal channels, the existence
+    channel 0/1 (a real scan's images give the same check; the tests use one)."""
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal(tuple(shape)).astype(np.float32)
+    x[..., -1] = x[..., -1] > 0
+    return x
+
+
+def export_onnx(
+    model, params, batch_stats, image_shape: Sequence[int], path: str | os.PathLike, *,
+    batch: int | None = None, opset: int = ONNX_OPSET, class_names=None, data_config=None,
+    check: bool = True,
+) -> pathlib.Path:  # fmt: skip
+    """Write the inference forward as an ONNX model and its `<path>.json` sidecar.
+
+    Args:
+      model, params, batch_stats: the flax module and its variables.
+      image_shape: (H, W, C) of one input image (fixed; the batch axis is dynamic unless
+        `batch` is given).
+      path: the .onnx file written (weights inside: about 4 bytes per parameter).
+      opset: the ONNX opset (default :data:`ONNX_OPSET`), recorded in the file and the
+        sidecar.
+      class_names, data_config: as in :func:`export_forward`.
+      check: run the written file in onnxruntime on :func:`check_images` (batch 2 when
+        dynamic, so the dynamic axis is exercised) against the jitted forward of
+        :func:`deployable` (`model` in float32, our XLA forms); ExportError
+        when they differ by more than :data:`ONNX_TOLERANCE` (the difference goes into the
+        sidecar).
+    Returns:
+      the path written.
+    """
+    import onnx
+
+    from rangeformer_jax import models
+
+    proto = onnx_model(model, params, batch_stats, image_shape, batch=batch, opset=opset)
+    path = pathlib.Path(path)
+    _write_atomic(path, proto.SerializeToString())
+    names = output_names(model)
+    shapes = {o.name: [d.dim_param or d.dim_value for d in o.type.tensor_type.shape.dim]
+              for o in proto.graph.output}  # fmt: skip
+    meta = {
+        "format": ONNX_FORMAT,
+        "input": ONNX_INPUT,
+        "input_shape": ["B" if batch is None else int(batch), *map(int, image_shape)],
+        "dynamic_axes": {ONNX_INPUT: {"0": "B"}} if batch is None else {},
+        "outputs": {k: shapes[k] for k in names},
+        "opset": int(opset),
+        "producer": f"jax2onnx {importlib.metadata.version('jax2onnx')}, jax {jax.__version__}",
+        "onnx_ir_version": int(proto.ir_version),
+    }
+    if check:
+        images = check_images((2 if batch is None else batch, *image_shape))
+        want = models.make_forward(deployable(model))(params, batch_stats or {}, images)
+        got = run_onnx(onnx_session(path), images)
+        diff = onnx_difference(got, want)
+        meta["check"] = {"images": list(images.shape), "max_difference": diff,
+                         "tolerance": ONNX_TOLERANCE, "runtime": _ort_version()}  # fmt: skip
+        if not diff <= ONNX_TOLERANCE:
+            raise ExportError(
+                f"{path}: onnxruntime's outputs differ from the jitted forward by {diff:.2e} "
+                f"(> {ONNX_TOLERANCE:g})"
+            )
+    onnx.checker.check_model(str(path))
+    _write_metadata(path, meta, class_names, data_config)
+    return path
+
+
+def _ort_version() -> str:
+    import onnxruntime
+
+    return f"onnxruntime {onnxruntime.__version__}"
+
+
+# ----------------------------------------------------------------------------- workdirs
+
+FORMATS = ("onnx", "stablehlo")
+
+
+def export_workdir(
+    workdir, output_dir, fmt: str = "onnx", *, step: str | int = "best",
+    batch: int | None = None, opset: int | None = None,
+) -> pathlib.Path:  # fmt: skip
+    """Export a training workdir's model (`step` as `checkpoint.restore_variables` takes
+    it) to OUTPUT_DIR/model.onnx (`fmt` "onnx": dynamic batch unless `batch`, `opset`
+    default :data:`ONNX_OPSET`) or
+    OUTPUT_DIR/model.jaxexport ("stablehlo": batch `batch`, default 1), each with its
+    `.json` sidecar. The input images are those the model was trained on (the workdir's
+    data group: H x W / STR views, its normalisation). Returns the file written."""
+    from rangeformer_jax import checkpoint, models
+    from rangeformer_jax.data import datasets
+
+    if fmt not in FORMATS:
+        raise ValueError(f"export format {fmt!r}: choose one of {FORMATS}")
+    if batch is not None and batch < 1:
+        raise ValueError(f"export batch must be >= 1, got {batch}")
+    variables, cfg, _ = checkpoint.restore_variables(workdir, step)
+    model = models.build(cfg.model)
+    image = models.input_shape(cfg.data)[1:]
+    kw = dict(class_names=datasets.get(cfg.data.dataset).label_set.class_names,
+              data_config=cfg.data)  # fmt: skip
+    out = pathlib.Path(output_dir)
+    params, stats = variables["params"], variables["batch_stats"]
+    if fmt == "onnx":
+        opset = ONNX_OPSET if opset is None else opset
+        return export_onnx(model, params, stats, image, out / "model.onnx", batch=batch,
+                           opset=opset, **kw)  # fmt: skip
+    return export_forward(model, params, stats, (batch or 1, *image), out / "model.jaxexport", **kw)
+
+
+def describe(path: str | os.PathLike) -> str:
+    """One line about an export, from its sidecar: format, input and outputs, and for ONNX
+    the opset and onnxruntime's check."""
+    meta = json.loads(pathlib.Path(str(path) + ".json").read_text())
+    dims = lambda shape: "x".join(str(d) for d in shape)  # noqa: E731
+    outs = ", ".join(f"{k} {dims(v)}" for k, v in meta["outputs"].items())
+    if meta["format"] != ONNX_FORMAT:
+        return f"jax.export, input {dims(meta['input_shape'])}, outputs {outs}"
+    line = f"ONNX opset {meta['opset']}, input {meta['input']} {dims(meta['input_shape'])}, "
+    line += f"outputs {outs}"
+    if "check" in meta:
+        c = meta["check"]
+        line += (f"; {c['runtime']} on {dims(c['images'])} images: {c['max_difference']:.1e} "
+                 f"from the jitted forward (tolerance {c['tolerance']:g})")  # fmt: skip
+    return line

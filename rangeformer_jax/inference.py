@@ -68,6 +68,7 @@ log = logging.getLogger("rangeformer_jax")
 
 POSTPROCESS = ("none", "knn", "nla")
 FIT_CHECKS = ("warn", "strict", "off")
+BACKENDS = ("xla", "onnxruntime")
 
 
 class SensorFitError(Exception):
@@ -95,6 +96,8 @@ class Options:
     point_bucket: int
     fit_check: str = "warn"
     dtype: str | None = None  # compute-dtype policy of the forward; None = model.dtype
+    backend: str = "xla"  # xla | onnxruntime (BACKENDS)
+    cpu_fusion: str | None = None  # XLA CPU library fusions; None = the default
     tta_transforms: tuple | None = None  # explicit [(mat 3x3, shift 3)] list (tests)
 
     def settings(self) -> dict:
@@ -134,8 +137,13 @@ def _check_options(o: Options, width: int) -> None:
         raise ValueError(f"fit_check={o.fit_check!r}: choose one of {FIT_CHECKS}")
     if o.knn_rule not in pp.KNN_RULES:
         raise ValueError(f"knn_rule={o.knn_rule!r}: choose one of {pp.KNN_RULES}")
+    if o.backend not in BACKENDS:
+        raise ValueError(f"backend={o.backend!r}: choose one of {BACKENDS}")
     if o.dtype is not None:
         model_options.resolve_policy(o.dtype)
+        if o.backend == "onnxruntime" and model_options.resolve_policy(o.dtype) != "float32":
+            raise ValueError(f"dtype={o.dtype!r}: the onnxruntime backend runs float32")
+    model_options.check_cpu_fusion(o.cpu_fusion)
     for name in ("num_sub", "str_views", "tta_votes", "votes_per_batch", "point_bucket"):
         v = getattr(o, name)
         if not (isinstance(v, (int, np.integer)) and v >= 1):
@@ -302,23 +310,46 @@ class Predictor:
             out.append(pipeline.eval_record(pts, gt[0], data, gt[1], **kw))
         return out
 
-    def forward_fn(self, dtype: str | None = None):
+    def forward_fn(self, dtype: str | None = None, cpu_fusion: str | None = None):
         """The jitted forward of the model under compute-dtype policy `dtype` (a name of
-        models/options.py; None: the model's own), built once per policy."""
+        models/options.py; None: the model's own) and XLA CPU fusion setting `cpu_fusion`
+        (None: the default), built once per pair."""
         policy = model_options.resolve_policy(dtype) if dtype is not None else None
-        if policy not in self._forwards:
+        key = (policy, model_options.check_cpu_fusion(cpu_fusion))
+        if key not in self._forwards:
             model = self.model
             if policy is not None:
                 compute, operands = model_options.POLICIES[policy]
                 model = model.clone(dtype=compute, matmul_dtype=operands)
-            self._forwards[policy] = models.make_forward(model)
-        return self._forwards[policy]
+            self._forwards[key] = models.make_forward(model, key[1])
+        return self._forwards[key]
 
-    def forward(self, images: np.ndarray, batch: int, dtype: str | None = None) -> dict:
+    def onnx_forward(self, image_shape: tuple[int, int, int]):
+        """``images -> outputs`` of the onnxruntime backend for images [B, *image_shape]:
+        the float32 ONNX export of the forward (`export.onnx_model`, dynamic batch) in an
+        onnxruntime CPU session, built once per image shape."""
+        key = ("onnxruntime", tuple(int(d) for d in image_shape))
+        if key not in self._forwards:
+            from rangeformer_jax import export
+
+            proto = export.onnx_model(self.model, self.params, self.batch_stats, key[1])
+            session = export.onnx_session(proto)
+            self._forwards[key] = lambda images: export.run_onnx(session, images)
+        return self._forwards[key]
+
+    def forward(
+        self, images: np.ndarray, batch: int, dtype: str | None = None, backend: str = "xla",
+        cpu_fusion: str | None = None,
+    ) -> dict:  # fmt: skip
         """Model outputs of images [M,H,W',6], run in chunks of exactly `batch` images (the
-        last one zero-padded) so that every call has the same shape; `dtype` as in
-        :meth:`forward_fn`."""
-        forward = self.forward_fn(dtype)
+        last one zero-padded) so that every call has the same shape; `dtype` and
+        `cpu_fusion` as in :meth:`forward_fn` (backend "xla"), or by onnxruntime
+        (:meth:`onnx_forward`, backend "onnxruntime")."""
+        if backend == "onnxruntime":
+            run = self.onnx_forward(images.shape[1:])
+            forward = lambda params, batch_stats, x: run(x)  # noqa: E731
+        else:
+            forward = self.forward_fn(dtype, cpu_fusion)
         m = images.shape[0]
         chunks: dict[str, list] = {}
         for lo in range(0, m, batch):
@@ -411,7 +442,8 @@ class Predictor:
         t1 = time.perf_counter()
         v = records[0].num_views
         images = np.concatenate([r.range_image for r in records])
-        outputs = self.forward(images, v * min(opts.votes_per_batch, len(records)), opts.dtype)
+        batch = v * min(opts.votes_per_batch, len(records))
+        outputs = self.forward(images, batch, opts.dtype, opts.backend, opts.cpu_fusion)
         t2 = time.perf_counter()
         logits = np.asarray(outputs["logits"], np.float32).copy()
         if opts.knn_rule != "peer":  # the peers' user.py takes the argmax over every class

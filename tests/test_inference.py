@@ -100,7 +100,7 @@ def test_predictor_dtype_option_runs_the_bfloat16_matmul_forward(predictor, scan
     b = predictor.forward(images, images.shape[0], "bfloat16_matmul")["logits"]
     assert 0 < np.max(np.abs(a - b)) < 2e-2 * np.max(np.abs(a))
     assert predictor.options(dtype="bfloat16_matmul").settings()["dtype"] == "bfloat16_matmul"
-    assert set(predictor._forwards) == {None, "bfloat16_matmul"}
+    assert set(predictor._forwards) == {(None, "xla"), ("bfloat16_matmul", "xla")}
     with pytest.raises(ValueError, match="unknown dtype 'bf16'"):
         predictor(scan, dtype="bf16")
 

@@ -111,11 +111,13 @@ def init_variables(model, params_rng: jax.Array, dropout_rng: jax.Array, shape) 
     return jax.jit(init)(params_rng, dropout_rng)
 
 
-def make_forward(model):
+def make_forward(model, cpu_fusion: str | None = None):
     """Jitted inference forward: (params, batch_stats, images [V,H,W,6]) -> outputs (eval
-    mode, no auxiliary heads)."""
+    mode, no auxiliary heads). `cpu_fusion`: XLA's CPU library fusions for a compile on
+    the CPU (:data:`options.CPU_FUSIONS`; None: :data:`options.CPU_FUSION_DEFAULT`)."""
 
     def forward(params, batch_stats, images):
         return model.apply({"params": params, "batch_stats": batch_stats}, images, train=False)
 
-    return jax.jit(forward)
+    opts = options.compiler_options(cpu_fusion, jax.default_backend())
+    return jax.jit(forward, compiler_options=opts or None)

@@ -41,18 +41,53 @@ tests check that); what differs is how XLA is asked to compute them, and why:
   multiplies the float32 cotangent with a bfloat16 operand (which XLA upcasts: a float32
   product) and rounds both gradients to bfloat16; the hand-written backward rounds the
   cotangent once and keeps both products in the fast bf16 x bf16 -> f32 form.
+
+Inside :func:`plain_forms` (for the ONNX export, ``rangeformer_jax.export``) the forward
+uses the textbook form of each instead, one ONNX operator each, where a deployment
+runtime has its own kernel: the attention unchunked (``jax.nn.dot_product_attention``'s
+XLA form: MatMul, Softmax, MatMul; no ``platform_dependent`` choice and no chunk loop) and
+the depthwise and patchify convolutions as grouped / strided ``lax.conv`` (Conv). Same
+values, within float32 rounding. (The upsampling's phase formula converts as it is:
+slices, multiply-adds and a reshape, for any batch size; ONNX's Resize would need a
+fixed one.)
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
+import threading
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from rangeformer_jax.models import cpu_kernels
+
+# ------------------------------------------------------------ plain forms (export)
+_plain_lock = threading.Lock()
+_plain_depth = 0
+
+
+@contextlib.contextmanager
+def plain_forms():
+    """Within this block the functions here trace their textbook forms (module docstring):
+    what a converter to another runtime (ONNX) can express, one operator each. A trace
+    made inside must not be reused outside: jit the function inside the block."""
+    global _plain_depth
+    with _plain_lock:
+        _plain_depth += 1
+    try:
+        yield
+    finally:
+        with _plain_lock:
+            _plain_depth -= 1
+
+
+def plain_forms_active() -> bool:
+    """Whether :func:`plain_forms` is in force."""
+    return _plain_depth > 0
 
 
 # ------------------------------------------------------------ GELU
@@ -203,6 +238,8 @@ def depthwise_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array | None = Non
         raise ValueError(
             f"depthwise_conv: kernel has {kernel.shape[3]} channels, x has {x.shape[-1]}"
         )
+    if plain_forms_active():
+        return reference_depthwise_conv(x, kernel, bias)
     out = _dwconv(x, kernel.astype(x.dtype)[:, :, 0, :])
     if bias is not None:
         out = out + bias.astype(x.dtype)
@@ -354,6 +391,8 @@ def patchify_conv(
         raise ValueError(
             f"patchify_conv: kernel must be [r, r, {x.shape[-1]}, Cout], got {kernel.shape}"
         )
+    if plain_forms_active() and operand_dtype is None:
+        return reference_patchify_conv(x, kernel, bias)
     w = kernel.reshape(r * r * kernel.shape[2], kernel.shape[3]).astype(x.dtype)
     out = matmul(patchify(x, r), w, operand_dtype)
     return out if bias is None else out + bias.astype(x.dtype)
@@ -467,9 +506,11 @@ def _upsample_axis(x: jax.Array, factor: int, axis: int) -> jax.Array:
     if factor == 1:
         return x
     n = x.shape[axis]
-    pad = [(0, 0)] * x.ndim
-    pad[axis] = (1, 1)
-    xp = jnp.pad(x, pad, mode="edge")  # xp[i + 1] = x[clamp(i)]
+    # xp[i + 1] = x[clamp(i)]. Written out rather than jnp.pad(mode="edge"), which also
+    # concatenates empty pads on every other axis: XLA drops those, but ONNX converters
+    # emit Concats whose declared shapes onnxruntime rejects.
+    edge = lambda i: jax.lax.slice_in_dim(x, i, i + 1, axis=axis)
+    xp = jnp.concatenate([edge(0), x, edge(n - 1)], axis=axis)
 
     def sl(start):
         return jax.lax.slice_in_dim(xp, start, start + n, axis=axis)
@@ -687,6 +728,8 @@ def attention(
     never exist whole (at stage 1 of a full-width scan they would dwarf the activations)
     and the backward recomputes them chunk by chunk.
     """
+    if plain_forms_active():
+        return _library_attention(q, k, v, "xla", None)
     if implementation is None:
         # Chosen per lowering platform, not by the host that traces: an export for
         # ("cpu", "cuda") or a CUDA compile from a CPU host gets the fused/XLA form on CUDA.

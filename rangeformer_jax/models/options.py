@@ -13,6 +13,16 @@ Compute-dtype policies (``model.dtype``), as (compute dtype, matmul operand dtyp
   upcasts full bfloat16 arithmetic, so ``bfloat16`` is slower there.
 * ``cpu_auto``: ``bfloat16_matmul`` on a CPU that has bfloat16 dot instructions
   (:func:`cpu_has_bf16_dot`), ``float32`` elsewhere; the CPU configs' default.
+
+XLA CPU library fusions (:data:`CPU_FUSIONS`, ``inference.cpu_fusion``): which of XLA's
+CPU library back ends (XNNPACK, YNNPACK, oneDNN) may take over fused dots, elementwise
+and reduce ops of a forward compiled for the CPU. They are per-compilation options of
+that one jitted function (:func:`compiler_options`), the same fields as the
+``--xla_cpu_experimental_*`` entries of ``XLA_FLAGS``: they apply in a process whose jax
+has already started (a notebook), leave every other program (the train step) as it is,
+and a user's own ``XLA_FLAGS`` still set what they do not name.
+:data:`CPU_FUSION_DEFAULT` is the setting the ``cpu_inference`` benchmark chose
+(BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -89,3 +99,39 @@ def check_build_args(
     if bad:
         raise ValueError(f"{who}: unknown {cls.__name__} attribute(s) {bad}")
     return dtypes
+
+
+# ----------------------------------------------------------------------------- XLA CPU fusions
+_DOT_ELTWISE_REDUCE = ",".join(f"LIBRARY_FUSION_TYPE_{t}" for t in ("DOT", "ELTWISE", "REDUCE"))
+# name -> per-compilation XLA debug options. XLA_FLAGS spells the fusion types "dot,eltwise,
+# reduce"; as compile options they are the proto's enum names.
+CPU_FUSIONS: dict[str, dict[str, str | bool]] = {
+    "xla": {},  # XLA's own choice (what a plain jax.jit gets)
+    "xnnpack": {
+        "xla_cpu_experimental_xnn_fusion_type": _DOT_ELTWISE_REDUCE,
+        "xla_cpu_experimental_xnn_graph_fusion_mode": "XNN_GRAPH_FUSION_MODE_GREEDY",
+    },
+    "ynnpack": {"xla_cpu_experimental_ynn_fusion_type": _DOT_ELTWISE_REDUCE},
+    "onednn": {
+        "xla_cpu_use_onednn": True,
+        "xla_cpu_experimental_onednn_fusion_type": _DOT_ELTWISE_REDUCE,
+    },
+}
+# The CPU default of `inference.cpu_fusion` (None there means this).
+CPU_FUSION_DEFAULT = "xla"
+
+
+def check_cpu_fusion(name: str | None) -> str:
+    """The :data:`CPU_FUSIONS` entry `name` stands for (None: the default); ValueError for
+    an unknown one."""
+    name = CPU_FUSION_DEFAULT if name is None else name
+    if name not in CPU_FUSIONS:
+        raise ValueError(f"cpu_fusion={name!r}: choose from {sorted(CPU_FUSIONS)}")
+    return name
+
+
+def compiler_options(cpu_fusion: str | None, backend: str) -> dict[str, str | bool]:
+    """``jax.jit(compiler_options=...)`` of a forward compiled for `backend` ("cpu",
+    "gpu", ...): the CPU fusion setting's options on the CPU, nothing elsewhere."""
+    name = check_cpu_fusion(cpu_fusion)
+    return dict(CPU_FUSIONS[name]) if backend == "cpu" else {}
