@@ -138,16 +138,26 @@ class HFPeer:
             rate[dt] = 1 / common.timed(lambda b=b: b @ b, 3).wall
         return rate[torch.bfloat16] / rate[torch.float32]
 
-    def times(self, e: np.ndarray, reps: int, autocast: bool = False) -> tuple[float, float]:
-        """(forward s, forward+backward s) on the NHWC input `e`, in float32 or under
-        ``torch.autocast("cpu", torch.bfloat16)`` (PyTorch's CPU mixed precision)."""
-        torch, hf = self.torch, self.model
+    def _input(self, e: np.ndarray, autocast: bool):
+        torch = self.torch
         xt = torch.from_numpy(np.asarray(e).transpose(0, 3, 1, 2).copy())
-        mixed = lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast)
+        return xt, lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast)
+
+    def forward_time(self, e: np.ndarray, reps: int, autocast: bool = False) -> float:
+        """Forward s (eval, no grad) on the NHWC input `e`, in float32 or under
+        ``torch.autocast("cpu", torch.bfloat16)`` (PyTorch's CPU mixed precision)."""
+        xt, mixed = self._input(e, autocast)
 
         def torch_fwd():
-            with torch.no_grad(), mixed():
-                return hf(pixel_values=xt).logits
+            with self.torch.no_grad(), mixed():
+                return self.model(pixel_values=xt).logits
+
+        return common.timed(torch_fwd, reps).wall
+
+    def times(self, e: np.ndarray, reps: int, autocast: bool = False) -> tuple[float, float]:
+        """(forward s, forward+backward s) on the NHWC input `e` (as :meth:`forward_time`)."""
+        hf = self.model
+        xt, mixed = self._input(e, autocast)
 
         def torch_fb():
             hf.zero_grad(set_to_none=True)
@@ -155,7 +165,7 @@ class HFPeer:
                 loss = (hf(pixel_values=xt).logits.float() ** 2).mean()
             loss.backward()
 
-        return common.timed(torch_fwd, reps).wall, common.timed(torch_fb, reps).wall
+        return self.forward_time(e, reps, autocast), common.timed(torch_fb, reps).wall
 
 
 def embedding(size):

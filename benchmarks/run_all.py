@@ -178,6 +178,24 @@ BENCHES = (
         "Paper: 37 ms per scan at 64x2048 (STR: 32 ms) on a GPU.",
     ),
     Bench(
+        "cpu_inference",
+        "CPU inference: XLA's library fusions and onnxruntime against the PyTorch peer",
+        (),
+        ("--quick",),
+        "The whole network's forward (batch 1, float32, random weights) on the shared real "
+        "scan rasterized at 64x512 and 64x2048, tiny and base, each backend in its own "
+        "process on the same inputs: the jitted forward as a plain jax.jit compiles it "
+        "(xla), the same with XLA's CPU library fusions as per-compilation options "
+        "(xnnpack, ynnpack, onednn: models/options.py CPU_FUSIONS, the Predictor's "
+        "`inference.cpu_fusion`), and the ONNX export in onnxruntime (`inference.backend`); "
+        "the Hugging Face SegFormer of the model section (encoder + head, torch CPU, same "
+        "threads) measured in the same run. Outputs against xla's, whether the compiled "
+        "program differs from xla's, and the CPU default: the fastest backend within 1e-5 "
+        "of xla's outputs everywhere. Target: that default's base forward >= 2x the peer at "
+        "64x512 and 64x2048.",
+        backend="cpu",
+    ),
+    Bench(
         "device_check",
         "The prepared run on a GPU: parity with the CPU, speed, train-step memory",
         ("--out", "benchmarks/out/device_check"),

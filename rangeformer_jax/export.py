@@ -284,7 +284,7 @@ def function_to_onnx(
 
     spec = tuple("B" if d is None else int(d) for d in input_shape)
     # onnx_ir warns once per shape operand of a Reshape whose dtype it leaves unset (the
-    # file is valid and runs: the check below); quiet only while converting.
+    # file is valid and runs, as export_onnx checks); quiet only while converting.
     serde = logging.getLogger("onnx_ir.serde")
     level = serde.level
     serde.setLevel(logging.ERROR)
@@ -294,6 +294,8 @@ def function_to_onnx(
                 fn, [spec], model_name=model_name, opset=int(opset),
                 input_names=[ONNX_INPUT], output_names=list(names),
             )  # fmt: skip
+    except NotImplementedError as e:  # a JAX primitive without an ONNX conversion: name it
+        raise ExportError(f"ONNX export: {e}") from e
     finally:
         serde.setLevel(level)
 

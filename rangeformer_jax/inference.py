@@ -15,7 +15,10 @@ size (one compilation per chunk shape, whatever N is) -> each point takes its pi
 prediction in its own sub-cloud / view (every point is placed exactly once) -> kNN or
 NLA inside each image for the points that lost their pixel -> per-point probabilities
 averaged over the votes. The options are the config's `inference` group
-(rangeformer_jax/config.py), overridable per call.
+(rangeformer_jax/config.py), overridable per call. The forward is the jitted JAX one
+(`backend="xla"`, compiled with XLA's CPU library fusions `cpu_fusion` on a CPU:
+models/options.py) or its float32 ONNX export run by onnxruntime (`backend="onnxruntime"`:
+export.onnx_model, the onnx extra), equal within 1e-4 (tests/test_onnx.py).
 
 Decisions where the paper is silent:
   * The ignore class 0 is never predicted (its logit is masked). Points no view holds

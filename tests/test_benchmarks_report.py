@@ -116,3 +116,22 @@ def test_timed_is_the_median_after_warm_up():
 def test_shown_paths_are_relative_to_the_repository(tmp_path):
     assert common.shown(common.OUT_DIR / "x.png") == "benchmarks/out/x.png"
     assert common.shown(tmp_path) == str(tmp_path)
+
+
+def test_cpu_inference_chooses_the_fastest_backend_within_tolerance(capsys):
+    """benchmarks/cpu_inference.py's rule: the best geometric-mean speed-up over xla
+    among the backends measured everywhere whose outputs stay within 1e-5 of xla's."""
+    from benchmarks import cpu_inference as ci
+
+    args = ci.parse_args(["--variants", "base", "--sizes", "64x512,64x2048"])
+    cells = [("base", (64, 512)), ("base", (64, 2048))]
+    ms = {"xla": (100, 400), "ynnpack": (90, 380), "onnxruntime": (50, 200), "xnnpack": (80,)}
+    res = {n: {c: {"ms": t} for c, t in zip(cells, times, strict=False)} for n, times in ms.items()}
+    worst = {"xla": 0.0, "ynnpack": 6e-7, "onnxruntime": 3e-5, "xnnpack": 0.0}
+    # onnxruntime is faster but outside the tolerance; xnnpack missed a size
+    assert ci.choose_default(res, worst, args) == "ynnpack"
+    res["peer"] = {c: {"ms": 2 * t} for c, t in zip(cells, (90, 380), strict=True)}
+    ci.target_line(res, "ynnpack", args)
+    assert "2x the HF peer at 64x512 and 64x2048: met (64x512 2.00x" in capsys.readouterr().out
+    worst["ynnpack"] = 2e-5
+    assert ci.choose_default(res, worst, args) == "xla"

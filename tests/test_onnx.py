@@ -1,6 +1,7 @@
-"""ONNX export (rangeformer_jax/export.py) run in onnxruntime on real scans, for every
-network; the plain forms it traces compute the default forward; the Predictor's
-onnxruntime backend; `launch.py --mode=export`.
+"""The CPU inference backends and the deployment export: ONNX (rangeformer_jax/export.py)
+run in onnxruntime on real scans, for every network; the plain forms it traces compute the
+default forward; the Predictor's onnxruntime backend; `launch.py --mode=export`; XLA's CPU
+library fusions (models/options.py CPU_FUSIONS) keep the forward's outputs.
 
 Cheap by construction: the `test` variants at 32x64, two real SemanticKITTI scans
 projected at that size. The tests that need the `onnx` extra skip, saying so, without it.
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 
 from rangeformer_jax import checkpoint, export, inference, models
-from rangeformer_jax.models import numerics
+from rangeformer_jax.models import numerics, options
 
 # One worker imports jax2onnx's plugins (about 10 s) once for all of them.
 pytestmark = pytest.mark.xdist_group("onnx")
@@ -93,6 +94,31 @@ def test_plain_forms_compute_the_default_forward(real_images):
     for k in ("logits", "heatmap", "offset"):
         np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-5, atol=1e-5)
     assert not numerics.plain_forms_active()
+
+
+def test_cpu_fusion_settings_keep_the_forward_within_1e_5(real_images):
+    """The XLA CPU library fusions (compiled with XLA's optimisations, which the tests
+    otherwise turn off): outputs within 1e-5 of XLA's own choice on real scans, and the
+    YNNPACK setting does compile another program. oneDNN's is not compiled here: on CPUs
+    without AVX-512 XLA dies with SIGILL compiling it (models/options.py)."""
+    cfg = _config("rangeformer")
+    model = models.build(cfg.model)
+    v = _variables(model)
+    jax.config.update("jax_disable_most_optimizations", False)
+    try:
+        runs = {}
+        for name in ("xla", "xnnpack", "ynnpack"):
+            forward = models.make_forward(model, name)
+            compiled = forward.lower(v["params"], v["batch_stats"], real_images).compile()
+            fusions = len(re.findall(r'"kind":"__(?:xnn|ynn)_fusion"', compiled.as_text()))
+            out = compiled(v["params"], v["batch_stats"], real_images)["logits"]
+            runs[name] = (fusions, {"logits": jax.device_get(out)})
+    finally:
+        jax.config.update("jax_disable_most_optimizations", True)
+    assert runs["ynnpack"][0] > runs["xla"][0]
+    for name, (_, out) in runs.items():
+        assert export.onnx_difference(out, runs["xla"][1]) <= 1e-5, name
+    assert set(options.CPU_FUSIONS) >= set(runs) and options.CPU_FUSION_DEFAULT in runs
 
 
 @pytest.mark.parametrize("network", NETWORKS)
