@@ -4,8 +4,8 @@ against the Hugging Face PyTorch SegFormer of the `model` section measured in th
 run; then the CPU default that the numbers choose.
 
     python benchmarks/cpu_inference.py            # tiny and base at 64x512 and 64x2048
-    python benchmarks/cpu_inference.py --quick    # 64x512 only, one timed call each
-    python benchmarks/cpu_inference.py --variants tiny --sizes 64x256 --reps 1  # smoke run
+    python benchmarks/cpu_inference.py --quick    # 64x512 only, one round of one call
+    python benchmarks/cpu_inference.py --variants tiny --sizes 64x256 --quick  # smoke run
 
 Backends (`models/options.py` CPU_FUSIONS = the Predictor's `inference.cpu_fusion`, and
 `inference.backend`):
@@ -21,20 +21,26 @@ Backends (`models/options.py` CPU_FUSIONS = the Predictor's `inference.cpu_fusio
 
 Each backend runs in its own process (`--worker NAME`), one after the other, so a crash
 (oneDNN's dies with SIGILL on CPUs without AVX-512) is reported, not fatal, and no
-backend's threads or caches touch another's timings. Every process builds the same
+backend's threads or caches touch another's timings; that sequence runs `--rounds` times,
+every other round in reverse order, so that a drift of the host's speed over the minutes
+of a run (a VM's neighbours: this host's own load average does not show them) does not
+favour the backends that happen to run early. Every process builds the same
 inputs: the shared real scan sequences/00/velodyne/000000.bin rasterized at 64xW as the
 Predictor does (one view, batch 1), random weights from seed 0, float32 compute (what
 `cpu_auto` is on a CPU without bfloat16 dot instructions; the bf16 policy is the `model`
 section's). Ours is the whole network (REM + encoder + head) on the 6-channel image; the
 peer is encoder + head on a 128-channel embedding (it has no REM, about 0.5% of the
-FLOPs), so the ratio against it is conservative for us. Times are medians of `--reps`
-calls after a warm-up call (benchmarks/common.py); "compile s" is jit compilation, or ONNX
+FLOPs), so the ratio against it is conservative for us. Times are medians of all the
+calls of every round (`--reps` per round, each process after a warm-up call: the rule of
+benchmarks/common.py); "compile s" is jit compilation, or ONNX
 conversion plus session creation. Outputs are the logits against xla's, as
 `export.onnx_difference` measures them (max |diff| / max(1, max |xla|)); "same program"
 says whether the compiled HLO equals xla's.
 
 The CPU default: the fastest backend (geometric mean over every measured variant and
-size of its speed-up over xla) whose outputs stay within 1e-5 of xla's everywhere.
+size of its speed-up over xla) whose outputs stay within 1e-5 of xla's everywhere, if it
+beats xla by more than this run's noise: the largest time difference between xla and a
+backend that compiled the very same program (xnnpack, on this jaxlib); else xla.
 """
 
 from __future__ import annotations
@@ -70,8 +76,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--variants", default="tiny,base")
     ap.add_argument("--sizes", default=None, help="HxW,... (default 64x512,64x2048)")
-    ap.add_argument("--reps", type=int, default=None, help="timed calls (default 3, quick 1)")
-    ap.add_argument("--quick", action="store_true", help="64x512 only, one timed call")
+    ap.add_argument("--reps", type=int, default=None, help="timed calls a round (default 2)")
+    ap.add_argument("--rounds", type=int, default=None, help="runs of every backend (default 2)")
+    ap.add_argument("--quick", action="store_true", help="64x512 only, 1 round of 1 call")
     ap.add_argument("--backends", default=",".join(BACKENDS))
     ap.add_argument("--no-peer", action="store_true", help="skip the PyTorch peer")
     ap.add_argument("--threads", type=int, default=os.cpu_count(), help="CPU threads (all)")
@@ -83,7 +90,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     args.size_list = [tuple(int(v) for v in s.split("x")) for s in sizes.split(",")]
     args.variant_list = args.variants.split(",")
     args.backend_list = args.backends.split(",")
-    args.reps = args.reps or (1 if args.quick else 3)
+    args.reps = args.reps or (1 if args.quick else 2)
+    args.rounds = args.rounds or (1 if args.quick else 2)
     bad = sorted(set(args.backend_list) - set(BACKENDS))
     if bad:
         ap.error(f"unknown backend(s) {bad}; choose from {BACKENDS}")
@@ -137,6 +145,18 @@ def _save(name: str, variant: str, size, logits) -> str:
     return str(path)
 
 
+def _calls(fn, args) -> tuple[list[float], object]:
+    """(ms of each of `args.reps` timed calls of `fn` after a warm-up one, the last call's
+    result): common.timed's calls, kept one by one so that rounds pool them."""
+    fn()  # warm-up: allocator, caches, lazy initialisation
+    times, result = [], None
+    for _ in range(args.reps):
+        t = common.timed(fn, 1, warmup=0)
+        times.append(t.wall * 1e3)
+        result = t.result
+    return times, result
+
+
 def _time_xla(name: str, variant: str, size, args) -> dict:
     import jax
 
@@ -147,9 +167,9 @@ def _time_xla(name: str, variant: str, size, args) -> dict:
     t0 = time.perf_counter()
     compiled = models.make_forward(model, name).lower(p, bs, images).compile()
     compile_s = time.perf_counter() - t0
-    t = common.timed(lambda: jax.block_until_ready(compiled(p, bs, images)["logits"]), args.reps)
-    return {"ms": t.wall * 1e3, "compile_s": compile_s, "program": program_digest(compiled),
-            "logits": _save(name, variant, size, t.result)}  # fmt: skip
+    times, out = _calls(lambda: jax.block_until_ready(compiled(p, bs, images)["logits"]), args)
+    return {"times_ms": times, "compile_s": compile_s, "program": program_digest(compiled),
+            "logits": _save(name, variant, size, out)}  # fmt: skip
 
 
 def _time_onnx(name: str, variant: str, size, args) -> dict:
@@ -160,9 +180,9 @@ def _time_onnx(name: str, variant: str, size, args) -> dict:
     proto = export.onnx_model(model, v["params"], v["batch_stats"], images.shape[1:])
     session = export.onnx_session(proto, args.threads)
     compile_s = time.perf_counter() - t0
-    t = common.timed(lambda: export.run_onnx(session, images)["logits"], args.reps)
-    return {"ms": t.wall * 1e3, "compile_s": compile_s,
-            "logits": _save(name, variant, size, t.result)}  # fmt: skip
+    times, out = _calls(lambda: export.run_onnx(session, images)["logits"], args)
+    return {"times_ms": times, "compile_s": compile_s,
+            "logits": _save(name, variant, size, out)}  # fmt: skip
 
 
 def model_worker(args) -> None:
@@ -183,8 +203,8 @@ def peer_worker(args) -> None:
     hf = bench_model.HFPeer(CLASSES, args.threads)
     for size in args.size_list:
         e = np.asarray(bench_model.embedding(size))
-        _emit({"backend": PEER, "variant": "base", "size": size,
-               "ms": hf.forward_time(e, args.reps) * 1e3})  # fmt: skip
+        times, _ = _calls(hf.forward_fn(e), args)
+        _emit({"backend": PEER, "variant": "base", "size": size, "times_ms": times})
 
 
 # ----------------------------------------------------------------------------- the run
@@ -233,7 +253,7 @@ def time_table(res: dict, failed: dict, args) -> None:
     names = [b for b in args.backend_list if b in res or b in failed]
     print(f"\n== forward ms, batch 1 (speed-up over xla); {args.threads} threads ==")
     head = f"{'model':>5} {'size':>8} | " + " | ".join(f"{n:>17}" for n in names)
-    print(head + (f" | {'HF peer':>8} {'peer/ours':>9}" if PEER in res else ""))
+    print(head + (f" | {'HF peer':>8} {'peer/xla':>9}" if PEER in res else ""))
     for variant, size in _cells(args):
         base = res.get("xla", {}).get((variant, size))
         cells = []
@@ -280,20 +300,42 @@ def detail_table(res: dict, args) -> dict:
     return worst
 
 
+def _same_program(res: dict, name: str, cells) -> bool:
+    """Whether `name` compiled xla's program at every cell (then any time difference
+    between them is this run's noise)."""
+    progs = [(res[name].get(c, {}).get("program"), res["xla"].get(c, {}).get("program"))
+             for c in cells]  # fmt: skip
+    return all(a is not None and a == b for a, b in progs)
+
+
 def choose_default(res: dict, worst: dict, args) -> str | None:
-    """The fastest backend within TOLERANCE of xla everywhere (geomean speed-up)."""
+    """The fastest backend within TOLERANCE of xla everywhere (geomean speed-up over xla
+    across the cells), when it beats xla by more than this run's noise: the largest time
+    difference between xla and a backend that compiled the same program; else xla."""
     cells = _cells(args)
-    scores = {}
+    if "xla" not in worst or not all(c in res["xla"] for c in cells):
+        print("chosen CPU default: none (xla did not run everywhere)")
+        return None
+    scores, same = {}, []
     for n, d in worst.items():
         if d <= TOLERANCE and all(c in res[n] for c in cells):
             ratios = [res["xla"][c]["ms"] / res[n][c]["ms"] for c in cells]
+            if n != "xla" and _same_program(res, n, cells):
+                same.append(n)
+                off = np.expm1(max(abs(np.log(r)) for r in ratios))
+                print(f"{n} compiled xla's program everywhere: its times differ from xla's "
+                      f"by noise alone (up to {off:.0%}); not a candidate")  # fmt: skip
+                continue
             scores[n] = float(np.exp(np.mean(np.log(ratios))))
-    if not scores:
-        print("chosen CPU default: none (xla did not run)")
-        return None
-    best = max(scores, key=lambda n: (scores[n], n == "xla"))
+    noise = max([0.0] + [abs(np.log(res["xla"][c]["ms"] / res[n][c]["ms"]))
+                         for n in same for c in cells])  # fmt: skip
     ranked = ", ".join(f"{n} {s:.2f}x" for n, s in sorted(scores.items(), key=lambda kv: -kv[1]))
     print(f"\ngeomean speed-up over xla, outputs within {TOLERANCE:g}: {ranked}")
+    fast = {n: sc for n, sc in scores.items() if n == "xla" or np.log(sc) > noise}
+    best = max(fast, key=lambda n: (fast[n], n == "xla"))
+    if noise > 0:
+        print(f"this run's noise (same program, different times): {np.expm1(noise):.0%}; "
+              f"a backend must beat xla by more to be chosen")  # fmt: skip
     from rangeformer_jax.models import options
 
     now = options.CPU_FUSION_DEFAULT
@@ -323,6 +365,32 @@ def target_line(res: dict, best: str | None, args) -> None:
         print(f"{what}: {common.verdict(min(ratios.values()) >= 2)} ({got}; {best})")
 
 
+def run_rounds(args) -> tuple[dict, dict]:
+    """Every backend (and the peer) `args.rounds` times, every other round in reverse
+    order: ({backend: {(variant, size): record with the pooled calls' median "ms"}},
+    {backend: why it failed})."""
+    res, failed = {}, {}
+    peer = not args.no_peer and "base" in args.variant_list
+    order = [*args.backend_list, *([PEER] if peer else [])]
+    for r in range(args.rounds):
+        for name in order if r % 2 == 0 else order[::-1]:
+            t0 = time.time()
+            records, why = run_backend(name, args)
+            for rec in records:
+                cell = res.setdefault(name, {}).setdefault((rec["variant"], rec["size"]), rec)
+                if cell is not rec:  # a later round: pool its calls
+                    cell["times_ms"] += rec["times_ms"]
+            if why is not None:
+                failed[name] = why
+            note = f"; failed: {why}" if why else ""
+            print(f"round {r + 1}, {name}: {len(records)} measurement(s) in "
+                  f"{time.time() - t0:.0f} s{note}", flush=True)  # fmt: skip
+    for cells in res.values():
+        for rec in cells.values():
+            rec["ms"] = float(np.median(rec["times_ms"]))
+    return res, failed
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.worker is not None:
@@ -330,18 +398,8 @@ def main(argv=None) -> int:
         return 0
     sizes = ", ".join(f"{h}x{w}" for h, w in args.size_list)
     print(f"inputs: {'/'.join(SCAN)} rasterized at {sizes}, batch 1, float32, random "
-          f"weights; median of {args.reps} after a warm-up")  # fmt: skip
-    res, failed = {}, {}
-    peer = not args.no_peer and "base" in args.variant_list
-    order = [*args.backend_list, *([PEER] if peer else [])]
-    for name in order:
-        t0 = time.time()
-        records, why = run_backend(name, args)
-        res[name] = {(r["variant"], r["size"]): r for r in records}
-        if why is not None:
-            failed[name] = why
-        print(f"{name}: {len(records)} measurement(s) in {time.time() - t0:.0f} s"
-              + (f"; failed: {why}" if why else ""), flush=True)  # fmt: skip
+          f"weights; median of {args.rounds} round(s) x {args.reps} call(s)")  # fmt: skip
+    res, failed = run_rounds(args)
     time_table(res, failed, args)
     worst = detail_table(res, args)
     best = choose_default(res, worst, args)

@@ -143,8 +143,8 @@ class HFPeer:
         xt = torch.from_numpy(np.asarray(e).transpose(0, 3, 1, 2).copy())
         return xt, lambda: torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast)
 
-    def forward_time(self, e: np.ndarray, reps: int, autocast: bool = False) -> float:
-        """Forward s (eval, no grad) on the NHWC input `e`, in float32 or under
+    def forward_fn(self, e: np.ndarray, autocast: bool = False):
+        """The forward (eval, no grad) on the NHWC input `e`, in float32 or under
         ``torch.autocast("cpu", torch.bfloat16)`` (PyTorch's CPU mixed precision)."""
         xt, mixed = self._input(e, autocast)
 
@@ -152,7 +152,11 @@ class HFPeer:
             with self.torch.no_grad(), mixed():
                 return self.model(pixel_values=xt).logits
 
-        return common.timed(torch_fwd, reps).wall
+        return torch_fwd
+
+    def forward_time(self, e: np.ndarray, reps: int, autocast: bool = False) -> float:
+        """Forward s of :meth:`forward_fn` (median of `reps` calls after a warm-up)."""
+        return common.timed(self.forward_fn(e, autocast), reps).wall
 
     def times(self, e: np.ndarray, reps: int, autocast: bool = False) -> tuple[float, float]:
         """(forward s, forward+backward s) on the NHWC input `e` (as :meth:`forward_time`)."""

@@ -184,7 +184,8 @@ BENCHES = (
         ("--quick",),
         "The whole network's forward (batch 1, float32, random weights) on the shared real "
         "scan rasterized at 64x512 and 64x2048, tiny and base, each backend in its own "
-        "process on the same inputs: the jitted forward as a plain jax.jit compiles it "
+        "process on the same inputs, in two rounds (the second in reverse order, against "
+        "the host's drift): the jitted forward as a plain jax.jit compiles it "
         "(xla), the same with XLA's CPU library fusions as per-compilation options "
         "(xnnpack, ynnpack, onednn: models/options.py CPU_FUSIONS, the Predictor's "
         "`inference.cpu_fusion`), and the ONNX export in onnxruntime (`inference.backend`); "

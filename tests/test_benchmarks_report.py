@@ -135,3 +135,14 @@ def test_cpu_inference_chooses_the_fastest_backend_within_tolerance(capsys):
     assert "2x the HF peer at 64x512 and 64x2048: met (64x512 2.00x" in capsys.readouterr().out
     worst["ynnpack"] = 2e-5
     assert ci.choose_default(res, worst, args) == "xla"
+
+    # A backend that compiled xla's program is faster by noise alone: never chosen, and
+    # its time difference is the noise another backend must beat.
+    def run(times, prog):
+        return {c: {"ms": t, "program": prog} for c, t in zip(cells, times, strict=True)}
+
+    res.update(xla=run((100, 400), "p"), xnnpack=run((70, 300), "p"), ynnpack=run((90, 380), "q"))
+    worst["ynnpack"] = 6e-7
+    assert ci.choose_default(res, worst, args) == "xla"  # ynnpack's 1.08x < the 1.43x noise
+    res["ynnpack"] = run((60, 200), "q")
+    assert ci.choose_default(res, worst, args) == "ynnpack"

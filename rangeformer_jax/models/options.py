@@ -112,6 +112,8 @@ CPU_FUSIONS: dict[str, dict[str, str | bool]] = {
         "xla_cpu_experimental_xnn_graph_fusion_mode": "XNN_GRAPH_FUSION_MODE_GREEDY",
     },
     "ynnpack": {"xla_cpu_experimental_ynn_fusion_type": _DOT_ELTWISE_REDUCE},
+    # jaxlib 0.10.2 dies with SIGILL compiling this (dnnl::graph::partition::compile_) on
+    # CPUs without AVX-512, such as the AMD EPYC of BENCHMARKS.md; each alone changes nothing.
     "onednn": {
         "xla_cpu_use_onednn": True,
         "xla_cpu_experimental_onednn_fusion_type": _DOT_ELTWISE_REDUCE,
