@@ -21,7 +21,7 @@ import pytest
 from rangeformer_jax import checkpoint, export, inference, models
 from rangeformer_jax.models import numerics, options
 
-# One worker imports jax2onnx's plugins (about 10 s) once for all of them.
+# One worker imports jax2onnx's plugins (its slowest part) once for all of them.
 pytestmark = pytest.mark.xdist_group("onnx")
 
 H, W = 32, 64
