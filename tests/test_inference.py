@@ -23,6 +23,7 @@ from rangeformer_jax.data import labels as L
 from rangeformer_jax.data import nuscenes as nu
 from rangeformer_jax.data import projection as P
 from rangeformer_jax.data import semantic_kitti as sk
+from rangeformer_jax.models.options import CPU_FUSION_DEFAULT
 
 # The session's trained run is built once: its modules share a worker (--dist loadgroup).
 pytestmark = pytest.mark.xdist_group("trained_run")
@@ -100,7 +101,8 @@ def test_predictor_dtype_option_runs_the_bfloat16_matmul_forward(predictor, scan
     b = predictor.forward(images, images.shape[0], "bfloat16_matmul")["logits"]
     assert 0 < np.max(np.abs(a - b)) < 2e-2 * np.max(np.abs(a))
     assert predictor.options(dtype="bfloat16_matmul").settings()["dtype"] == "bfloat16_matmul"
-    assert set(predictor._forwards) == {(None, "xla"), ("bfloat16_matmul", "xla")}
+    default = CPU_FUSION_DEFAULT
+    assert set(predictor._forwards) == {(None, default), ("bfloat16_matmul", default)}
     with pytest.raises(ValueError, match="unknown dtype 'bf16'"):
         predictor(scan, dtype="bf16")
 
@@ -137,7 +139,7 @@ def test_stacked_str_rangepost_puts_each_point_back_once(predictor, scan):
     pred = inference.Predictor(
         predictor.model, predictor.params, predictor.batch_stats, predictor.config
     )
-    pred._forwards[None] = _oracle_forward()  # the forward of the model's own dtype
+    pred._forwards[(None, CPU_FUSION_DEFAULT)] = _oracle_forward()  # the model's own dtype
     out = pred(pts, postprocess="none")
     opts = pred.options(postprocess="none")
     rec = pred.rasterize(pts, opts)[0]
