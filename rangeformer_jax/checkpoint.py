@@ -137,6 +137,20 @@ def _from_jsonable(state):
 # ----------------------------------------------------------------------------- inference
 
 
+def write_workdir(workdir: str | os.PathLike, state: Any, config) -> None:
+    """A workdir made without training (`--mode=import`): `state` saved as step 0 and
+    `config` as WORKDIR/config.json, so that eval, predict and export read it."""
+    workdir = pathlib.Path(workdir)
+    ckpt = Checkpoints(workdir / CHECKPOINT_DIR, 1, async_save=False)
+    try:
+        ckpt.save(0, state, None)
+        ckpt.wait()
+    finally:
+        ckpt.close()
+    if jax.process_index() == 0:
+        (workdir / CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))
+
+
 def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
     """The config a workdir was trained with (WORKDIR/config.json)."""
     path = pathlib.Path(workdir) / CONFIG_FILE

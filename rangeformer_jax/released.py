@@ -95,13 +95,7 @@ def import_checkpoint(config, path, workdir) -> dict:
         else {},
         "conversion": report.strip().splitlines(),
     }
-    ckpt = checkpoint.Checkpoints(workdir / checkpoint.CHECKPOINT_DIR, 1, async_save=False)
-    try:
-        ckpt.save(0, state, None)
-        ckpt.wait()
-    finally:
-        ckpt.close()
+    checkpoint.write_workdir(workdir, state, config)
     if jax.process_index() == 0:
-        (workdir / checkpoint.CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))
         (workdir / INFO_FILE).write_text(json.dumps(info, indent=2) + "\n")
     return info

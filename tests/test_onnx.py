@@ -180,25 +180,14 @@ def test_predictor_onnxruntime_backend_labels_as_the_xla_one(kitti_scans):
         pred.predict(pts, backend="trt")
 
 
-def _workdir(tmp_path, cfg, variables):
-    """A workdir as `--mode=import` writes one: config.json and one checkpoint."""
-    ckpt = checkpoint.Checkpoints(tmp_path / checkpoint.CHECKPOINT_DIR, 1, async_save=False)
-    try:
-        ckpt.save(0, variables, None)
-        ckpt.wait()
-    finally:
-        ckpt.close()
-    (tmp_path / checkpoint.CONFIG_FILE).write_text(cfg.to_json_best_effort(indent=2))
-    return tmp_path
-
-
 def test_export_mode_writes_checked_onnx_and_stablehlo_files(real_images, tmp_path, capsys):
     _needs_onnx()
     import launch
 
     cfg = _config("fidnet")
     v = _variables(models.build(cfg.model))
-    workdir = _workdir(tmp_path / "work", cfg, v)
+    workdir = tmp_path / "work"
+    checkpoint.write_workdir(workdir, v, cfg)  # as --mode=import writes one
     out = tmp_path / "out"
     args = dict(mode="export", workdir=str(workdir), output_dir=str(out), batch=None, opset=None)
     assert launch.run(types.SimpleNamespace(format="onnx", **args)) == 0
