@@ -134,7 +134,7 @@ def _row_predictor():
         None, {}, {}, c, num_sub=3, str_views=2, tta_votes=3, postprocess="none"
     )
 
-    def forward(images, batch, dtype=None):
+    def forward(images, batch, dtype=None, backend="xla", cpu_fusion=None):
         rows = np.arange(images.shape[1])
         onehot = np.eye(17, dtype=np.float32)[1 + rows % 16] * 10.0  # [H, C]
         return {"logits": np.broadcast_to(onehot[None, :, None], images.shape[:3] + (17,))}
