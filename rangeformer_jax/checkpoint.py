@@ -22,6 +22,8 @@ import jax
 import ml_collections
 import orbax.checkpoint as ocp
 
+from rangeformer_jax import distributed
+
 log = logging.getLogger("rangeformer_jax")
 
 CONFIG_FILE = "config.json"
@@ -147,7 +149,7 @@ def write_workdir(workdir: str | os.PathLike, state: Any, config) -> None:
         ckpt.wait()
     finally:
         ckpt.close()
-    if jax.process_index() == 0:
+    if distributed.is_primary():
         (workdir / CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))
 
 

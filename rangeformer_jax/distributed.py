@@ -144,7 +144,7 @@ def initialize(mesh, environ: Mapping[str, str] | None = None) -> None:
 def initialize_if_asked(config) -> None:
     """`initialize(config.mesh)` when the config asks for it (mesh.distributed), as every
     mode's entry point does; None or a config without the key: nothing."""
-    mesh = (config or {}).get("mesh", None) if hasattr(config or {}, "get") else None
+    mesh = None if config is None else config.get("mesh")
     if mesh is not None and bool(mesh.get("distributed", False)):
         initialize(mesh)
 
@@ -175,11 +175,3 @@ def allgather(obj: Any) -> list[Any]:
     padded[: data.size] = data
     parts = multihost_utils.process_allgather(padded)
     return [pickle.loads(parts[i, : int(sizes[i][0])].tobytes()) for i in range(len(parts))]
-
-
-def barrier(name: str) -> None:
-    """Wait until every process got here (no-op in one process)."""
-    if jax.process_count() > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices(name)

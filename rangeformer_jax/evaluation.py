@@ -139,9 +139,7 @@ def evaluate(
         try:
             scan = ds.load(rec)
         except (pipeline.DataError, ValueError, OSError) as e:
-            failed: list[str] = []
-            inference.report_failure(failed, rec.scan_path, e)
-            found.append((i, "failed", failed[0]))
+            found.append((i, "failed", inference.report_failure(rec.scan_path, e)))
             continue
         if scan["semantic"] is None:
             found.append((i, "unlabelled", None))

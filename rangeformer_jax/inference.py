@@ -620,16 +620,17 @@ def progress(total: int, desc: str, config):
     from tqdm.auto import tqdm
 
     # One bar per run: in several processes, process 0's (its share of the scans).
-    enabled = bool(config.get("train", {}).get("progress_bar", True)) and jax.process_index() == 0
+    enabled = bool(config.get("train", {}).get("progress_bar", True)) and distributed.is_primary()
     return tqdm(total=total, desc=desc, unit="scan", dynamic_ncols=True, disable=not enabled)
 
 
-def report_failure(failures: list, path, err: Exception) -> None:
-    """Record a scan that could not be read; it is skipped, the others go on."""
+def report_failure(path, err: Exception) -> str:
+    """Report a scan that could not be read (log and stderr); it is skipped, the others go
+    on. Returns the line that the run's failures list."""
     msg = f"{path}: {type(err).__name__}: {err}"
-    failures.append(msg)
     log.error("skipping scan %s", msg)
     print(f"error: skipping scan {msg}", file=sys.stderr)
+    return msg
 
 
 def print_settings(
@@ -717,7 +718,7 @@ def predict_workdir(
         try:
             pts, ring, sem, inst, fit = _predict_scan(predictor, ds, rec)
         except (pipeline.DataError, ValueError, OSError) as e:
-            found.append((i, _failure(rec.scan_path, e), None))
+            found.append((i, report_failure(rec.scan_path, e), None))
             continue
         found.append((i, None, None if fit is None else fit_summary(fit)))
         ds.write_prediction(out, name, rec, sem, inst)
@@ -750,12 +751,6 @@ def fit_summary(fit: dict) -> dict:
     keys = ("points", "rows", "clamped", "outside_fraction", "elevation_deg", "intensity_p99",
             "range_ratio", "problems")  # fmt: skip
     return {k: fit[k] for k in keys if k in fit}
-
-
-def _failure(path, err: Exception) -> str:
-    failed: list[str] = []
-    report_failure(failed, path, err)
-    return failed[0]
 
 
 def _gather(found: list, names: list[str]) -> tuple[list[str], dict]:
@@ -828,7 +823,7 @@ def predict_files(
             ring = read_ring(path) if predictor.rows == "ring" else None
             res = predictor.predict(points, source=str(path), ring=ring)
         except (pipeline.DataError, ValueError, OSError) as e:
-            found.append((i, _failure(path, e), None))
+            found.append((i, report_failure(path, e), None))
             continue
         found.append((i, None, None if res.fit is None else fit_summary(res.fit)))
         semantic_kitti.write_label(

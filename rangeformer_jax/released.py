@@ -22,11 +22,10 @@ from __future__ import annotations
 import json
 import pathlib
 
-import jax
 import ml_collections
 import numpy as np
 
-from rangeformer_jax import checkpoint, models, pretrained, train
+from rangeformer_jax import checkpoint, distributed, models, pretrained, train
 from rangeformer_jax import config as config_lib
 
 INFO_FILE = "released.json"
@@ -96,6 +95,6 @@ def import_checkpoint(config, path, workdir) -> dict:
         "conversion": report.strip().splitlines(),
     }
     checkpoint.write_workdir(workdir, state, config)
-    if jax.process_index() == 0:
+    if distributed.is_primary():
         (workdir / INFO_FILE).write_text(json.dumps(info, indent=2) + "\n")
     return info
