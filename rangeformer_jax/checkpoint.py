@@ -11,6 +11,7 @@ model's variables with `restore_variables`, which builds no optimizer:
 
 from __future__ import annotations
 
+import copy
 import functools
 import json
 import logging
@@ -20,6 +21,7 @@ from typing import Any
 
 import jax
 import ml_collections
+import numpy as np
 import orbax.checkpoint as ocp
 
 from rangeformer_jax import distributed
@@ -43,6 +45,26 @@ class _NoMetricsWarningFilter(logging.Filter):
 
 
 _NO_METRICS_FILTER = _NoMetricsWarningFilter()
+
+
+def _state_handler() -> ocp.PyTreeCheckpointHandler:
+    """The train state's handler: orbax's own, except that each array is written whole by
+    one replica. The state is replicated on every device; orbax's replica-parallel save
+    would cut every leaf into one slice per device so that hosts write disjoint parts,
+    and on the first save each slice shape is an eager op compiled on its own (thousands
+    of them on a CPU mesh). A few hundred MB of model do not need it: orbax itself turns it
+    off on GPUs."""
+    array_handler = copy.copy(ocp.type_handlers.get_type_handler(jax.Array))
+    array_handler._use_replica_parallel = False  # noqa: SLF001 - no public setter
+    registry = ocp.type_handlers.create_type_handler_registry(
+        *[(t, ocp.type_handlers.get_type_handler(t)) for t in _SAVED_TYPES],
+        (jax.Array, array_handler),
+    )
+    return ocp.PyTreeCheckpointHandler(type_handler_registry=registry)
+
+
+# What a train state holds besides jax arrays (orbax's default handlers for them).
+_SAVED_TYPES = (int, float, bytes, np.number, np.ndarray, str)
 
 
 class Checkpoints:
@@ -70,8 +92,14 @@ class Checkpoints:
         )
         self.directory = pathlib.Path(directory).absolute()
         logging.getLogger("absl").addFilter(_NO_METRICS_FILTER)  # idempotent (same object)
+        registry = ocp.handlers.DefaultCheckpointHandlerRegistry()
+        state_handler, data_handler = _state_handler(), ocp.JsonCheckpointHandler()
+        for args in (ocp.args.PyTreeSave, ocp.args.PyTreeRestore):
+            registry.add("state", args, state_handler)
+        for args in (ocp.args.JsonSave, ocp.args.JsonRestore):
+            registry.add("data", args, data_handler)
         self.manager = ocp.CheckpointManager(
-            self.directory, options=options, item_names=("state", "data")
+            self.directory, options=options, handler_registry=registry
         )
 
     def save(self, step: int, state: Any, data_state: Any, val_miou: float | None = None):
@@ -79,7 +107,7 @@ class Checkpoints:
         self.manager.save(
             step,
             args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state), data=ocp.args.JsonSave(data_json)
+                state=ocp.args.PyTreeSave(state), data=ocp.args.JsonSave(data_json)
             ),
             metrics=None if val_miou is None else {"val_miou": float(val_miou)},
             force=True,
@@ -97,7 +125,12 @@ class Checkpoints:
                 restored = self.manager.restore(
                     s,
                     args=ocp.args.Composite(
-                        state=ocp.args.StandardRestore(abstract_state),
+                        state=ocp.args.PyTreeRestore(
+                            abstract_state,
+                            restore_args=ocp.checkpoint_utils.construct_restore_args(
+                                abstract_state
+                            ),
+                        ),
                         data=ocp.args.JsonRestore(),
                     ),
                 )
