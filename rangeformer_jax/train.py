@@ -101,19 +101,31 @@ def init_state(model, tx, rng, shape) -> TrainState:
 
 
 def create_train_state(config, model, tx, mesh: Mesh) -> tuple[TrainState, Any]:
-    """The train state created directly with its (replicated) sharding on the mesh."""
+    """The train state of `init_state`, replicated on the mesh: (state, shardings).
+
+    Its parts are computed on one device by programs that depend on the model (and the
+    optimizer) alone, then placed on the mesh: runs on other meshes, process counts or
+    batch sizes share their compiles (the init program is the larger one to compile)."""
+    shape = models.input_shape(config.data)
     rng = jax.random.PRNGKey(config.train.seed)
-    init = functools.partial(init_state, model, tx, shape=models.input_shape(config.data))
-    abstract = jax.eval_shape(init, rng)
-    shardings = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec()), abstract)
-    lowered = jax.jit(init, out_shardings=shardings).lower(rng)
-    return lowered.compile(compiler_options=RUN_ONCE_OPTIONS)(rng), shardings
+    params_rng, dropout_rng, state_rng = jax.random.split(rng, 3)
+    variables = models.init_variables(model, params_rng, dropout_rng, shape)
+    opt_init = jax.jit(tx.init, compiler_options=RUN_ONCE_OPTIONS)
+    state = TrainState(
+        step=np.zeros((), np.int32),
+        params=variables["params"],
+        batch_stats=variables["batch_stats"],
+        opt_state=opt_init(variables["params"]),
+        rng=state_rng,
+    )
+    host = jax.device_get(state)
+    shardings = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec()), host)
+    # Every process holds the same values: each builds its devices' copies from them.
+    place = lambda x, s: jax.make_array_from_callback(np.shape(x), s, lambda i: x[i])  # noqa: E731
+    return jax.tree.map(place, host, shardings), shardings
 
 
-# A program that runs once (the initialisation) is compiled with XLA's least optimisation:
-# its compile, not its run, is what costs (the tiny model's init on a 2-core CPU: 25 s of
-# compiling at the default level).
-RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+RUN_ONCE_OPTIONS = models.RUN_ONCE_OPTIONS
 
 
 # ----------------------------------------------------------------------------- optimizer

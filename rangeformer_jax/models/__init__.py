@@ -127,7 +127,16 @@ def init_variables(model, params_rng: jax.Array, dropout_rng: jax.Array, shape) 
 
     # Jitted even when called eagerly (a notebook, a test): run op by op, the init forward
     # dispatches every layer's ops one at a time, several times slower than one compile.
-    return jax.jit(init)(params_rng, dropout_rng)
+    # (compiler options are for a top-level program only: not inside another's trace)
+    tracing = isinstance(params_rng, jax.core.Tracer)
+    options = None if tracing else RUN_ONCE_OPTIONS
+    return jax.jit(init, compiler_options=options)(params_rng, dropout_rng)
+
+
+# A program that runs once (the initialisation) is compiled with XLA's least optimisation:
+# its compile, not its run, is what costs (the tiny model's init on a 2-core CPU: 25 s of
+# compiling at the default level).
+RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def make_forward(model, cpu_fusion: str | None = None):
