@@ -247,7 +247,16 @@ def make_optimizer(
     config, total_steps: int, steps_per_epoch: int | None = None
 ) -> optax.GradientTransformation:
     """AdamW (or SGD) with the schedule and global-norm clipping, as PyTorch's AdamW / SGD
-    + clip_grad_norm_ + the schedule (OneCycleLR with beta1 cycled by default)."""
+    + clip_grad_norm_ + the schedule (OneCycleLR with beta1 cycled by default). The same
+    object for equal settings, so that `make_train_step` can reuse its jitted step."""
+    groups = {"optim": config.optim.to_dict(), "schedule": config.schedule.to_dict()}
+    key = json.dumps(groups, sort_keys=True)
+    n = None if steps_per_epoch is None else int(steps_per_epoch)
+    return models.reused(_optimizer, key, int(total_steps), n)
+
+
+def _optimizer(key: str, total_steps: int, steps_per_epoch: int | None):
+    config = ml_collections.ConfigDict(json.loads(key))
     o = config.optim
     sched = learning_rate_schedule(config, total_steps, steps_per_epoch)
     mask = None if o.get("decay_on", "weights") == "all" else _decay_mask
@@ -345,14 +354,24 @@ def train_step(
 
 
 def make_train_step(config, model, tx, mesh: Mesh, state_shardings):
-    """`train_step` jitted once with in/out shardings and donation of the old state."""
+    """`train_step` jitted once with in/out shardings and donation of the old state; the
+    same function for an equal model, the same optimizer object (`make_optimizer` gives
+    one per settings), equal loss settings, mesh and shardings (`models.reused`)."""
+    leaves, treedef = jax.tree.flatten(state_shardings)
+    loss = json.dumps(config.loss.to_dict(), sort_keys=True)
+    panoptic = bool(config.model.panoptic)
+    return models.reused(_train_step_program, model, tx, loss, panoptic, mesh, treedef, *leaves)
+
+
+def _train_step_program(model, tx, loss: str, panoptic: bool, mesh: Mesh, treedef, *leaves):
+    state_shardings = jax.tree.unflatten(treedef, leaves)
     batch_sharding = NamedSharding(mesh, PartitionSpec(DATA_AXIS))
     step = functools.partial(
         train_step,
         model=model,
         tx=tx,
-        loss_config=config.loss,
-        panoptic=bool(config.model.panoptic),
+        loss_config=ml_collections.ConfigDict(json.loads(loss)),
+        panoptic=panoptic,
         class_sharding=NamedSharding(mesh, PartitionSpec(DATA_AXIS)) if mesh.size > 1 else None,
     )
     return jax.jit(

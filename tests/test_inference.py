@@ -67,7 +67,10 @@ def test_predictor_from_workdir(trained, best_steps, predictor, scan):
     for a, b in zip(_leaves(predictor.params), _leaves(variables["params"]), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert predictor.defaults.num_sub == NUM_SUB and predictor.defaults.postprocess == "knn"
-    # any N: a small scan, a scan over one point bucket, and a tiny one
+    # any N: a small scan, a scan over one point bucket, and a tiny one. (The forward is
+    # the run's own: its validations compiled their shapes before; the first scan may add
+    # this one's, no other may.)
+    compiled = []
     for n in (scan.shape[0], 20000, 3):
         pts = (
             scan[:n]
@@ -77,7 +80,8 @@ def test_predictor_from_workdir(trained, best_steps, predictor, scan):
         lab = predictor(pts)
         assert lab.shape == (n,) and lab.dtype == np.int32
         assert lab.min() >= 1 and lab.max() < C  # the ignore class is never predicted
-    assert predictor.forward_fn()._cache_size() == 1  # one compiled shape for every N
+        compiled.append(predictor.forward_fn()._cache_size())
+    assert compiled[0] == compiled[-1] >= 1  # one compiled shape for every N
     assert inference.Predictor.from_workdir(workdir, step="latest").step == 4
     assert inference.Predictor.from_workdir(workdir, step=2).step == 2
     with pytest.raises(ValueError, match="step"):

@@ -18,6 +18,7 @@ which their forwards check).
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Mapping
 from typing import Any
@@ -116,7 +117,14 @@ def input_shape(data_config, batch: int = 1) -> tuple[int, int, int, int]:
 def init_variables(model, params_rng: jax.Array, dropout_rng: jax.Array, shape) -> dict:
     """{"params", "batch_stats"} of `model` for inputs of `shape` (traceable, so that
     `jax.eval_shape` gives their structure without computing them)."""
+    # (compiler options are for a top-level program only: not inside another's trace)
+    top_level = not isinstance(params_rng, jax.core.Tracer)
+    return reused(_init_program, model, tuple(int(d) for d in shape), top_level)(
+        params_rng, dropout_rng
+    )
 
+
+def _init_program(model, shape: tuple[int, ...], top_level: bool):
     def init(params_rng, dropout_rng):
         variables = model.init(
             {"params": params_rng, "dropout": dropout_rng},
@@ -127,10 +135,25 @@ def init_variables(model, params_rng: jax.Array, dropout_rng: jax.Array, shape) 
 
     # Jitted even when called eagerly (a notebook, a test): run op by op, the init forward
     # dispatches every layer's ops one at a time, several times slower than one compile.
-    # (compiler options are for a top-level program only: not inside another's trace)
-    tracing = isinstance(params_rng, jax.core.Tracer)
-    options = None if tracing else RUN_ONCE_OPTIONS
-    return jax.jit(init, compiler_options=options)(params_rng, dropout_rng)
+    return jax.jit(init, compiler_options=RUN_ONCE_OPTIONS if top_level else None)
+
+
+@functools.lru_cache(maxsize=64)
+def _reused(build, *key):
+    return build(*key)
+
+
+def reused(build, *key):
+    """``build(*key)``, built once per equal key in this process: a jitted function made
+    again for an equal model (flax modules compare by their fields) and settings would
+    trace, lower and fetch its compiled program again, which for the networks here costs
+    seconds (a second Predictor, each validation of a run, a notebook's second run). An
+    unhashable key (a module holding a list) builds a new one."""
+    try:
+        hash(key)
+    except TypeError:
+        return build(*key)
+    return _reused(build, *key)
 
 
 # A program that runs once (the initialisation) is compiled with XLA's least optimisation:
@@ -142,10 +165,14 @@ RUN_ONCE_OPTIONS = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expen
 def make_forward(model, cpu_fusion: str | None = None):
     """Jitted inference forward: (params, batch_stats, images [V,H,W,6]) -> outputs (eval
     mode, no auxiliary heads). `cpu_fusion`: XLA's CPU library fusions for a compile on
-    the CPU (:data:`options.CPU_FUSIONS`; None: :data:`options.CPU_FUSION_DEFAULT`)."""
+    the CPU (:data:`options.CPU_FUSIONS`; None: :data:`options.CPU_FUSION_DEFAULT`). The
+    same function for an equal model and setting (:func:`reused`)."""
+    return reused(_forward_program, model, cpu_fusion, jax.default_backend())
 
+
+def _forward_program(model, cpu_fusion: str | None, backend: str):
     def forward(params, batch_stats, images):
         return model.apply({"params": params, "batch_stats": batch_stats}, images, train=False)
 
-    opts = options.compiler_options(cpu_fusion, jax.default_backend())
+    opts = options.compiler_options(cpu_fusion, backend)
     return jax.jit(forward, compiler_options=opts or None)
