@@ -5,7 +5,9 @@ scans: the five whose corruption sits in their `__main__` block are run as scrip
 one-scan dataset copy in tmp_path (their process pool replaced by a serial map, their
 `np.random` seeded as the script seeds it), so the same draws must give the same points and
 labels exactly; fog and wet ground are called as functions on arrays. Their outputs hold raw
-ids; noise ids (21 / 22 / 23 SemanticKITTI, 41 / 43 nuScenes) become 0 (ignore) as ours.
+ids; noise ids (21 / 22 / 23 SemanticKITTI, 41 / 42 / 43 nuScenes) become 0 (ignore) as ours.
+Snow's simulation is called as a function on a scan crop, reading flakes we draw and write
+in its particle-file format.
 """
 
 from __future__ import annotations
@@ -14,10 +16,13 @@ import contextlib
 import faulthandler
 import importlib.util
 import multiprocessing
+import multiprocessing.pool  # Robo3D's snow reaches it as `mp.pool` without importing it
 import os
 import pathlib
 import pickle
+import random
 import runpy
+import shutil
 import sys
 import types
 
@@ -27,11 +32,12 @@ import pytest
 from rangeformer_jax.data import corruptions as C
 from rangeformer_jax.data import labels as L
 from rangeformer_jax.data import nuscenes as nu
+from rangeformer_jax.data import snow as snow_lib
 from rangeformer_jax.data import weather
 
 ROBO3D = pathlib.Path(__file__).resolve().parents[1].parent / "shared" / "reference" / "robo3d"
 SCRIPT_SEED = 1205  # every Robo3D script seeds random / np.random with it at import
-NOISE_IDS = {C.KITTI: (21, 22, 23), C.NUSCENES: (41, 43)}
+NOISE_IDS = {C.KITTI: (21, 22, 23), C.NUSCENES: (41, 42, 43)}
 LABEL_SET = {C.KITTI: L.SEMANTIC_KITTI, C.NUSCENES: L.NUSCENES}
 
 
@@ -389,7 +395,8 @@ def test_corruptions_as_training_augmentation(synthetic_root):
     assert pts.shape[0] < rec["points"].shape[0] // 4
     np.testing.assert_array_equal(ex["label"], P.rasterize(pts, 16, 64, labels=sem).label)
 
-    kw = dict(corruptions=C.AUGMENTATIONS, corruption_prob=1.0)
+    # Snow aside (seconds per synthetic scan; its determinism has its own test below).
+    kw = dict(corruptions=tuple(c for c in C.AUGMENTATIONS if c != "snow"), corruption_prob=1.0)
     a = PL.TrainTransform(_train_config(synthetic_root, **kw), records, seed=5)
     b = PL.TrainTransform(_train_config(synthetic_root, **kw), records, seed=5)
     for epoch in (0, 1):
@@ -404,4 +411,175 @@ def test_corruptions_as_training_augmentation(synthetic_root):
         x, y = plain.example(i, 0), off.example(i, 0)
         assert all(np.array_equal(x[k], y[k]) for k in x)
     with pytest.raises(ValueError, match="data.corruptions"):
-        PL.TrainTransform(_train_config(synthetic_root, corruptions=("snow",)), records, seed=0)
+        PL.TrainTransform(_train_config(synthetic_root, corruptions=("rain",)), records, seed=0)
+
+
+# ----------------------------------------------------------------------------- snow
+
+# The crop's azimuth half-width (deg): Robo3D's beam loop is Python per point.
+SNOW_CROP_DEG = {C.KITTI: 3.0, C.NUSCENES: 8.0}
+# The flakes written for the reference: drawn in a 25 m disk (the 80 m disk's density,
+# fewer to write and trace) and only those that can enter the crop's beams.
+SNOW_TEST_RADIUS = 25.0
+
+
+def _crop(points, raw, half_deg):
+    az = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
+    keep = np.abs(az) < half_deg
+    return points[keep], raw[keep]
+
+
+def _stub_unused(monkeypatch, *names, **attrs):
+    """Stand-ins for modules a reference imports but never calls on our path (sklearn's
+    RANSAC for its unused ground-plane fit, pyplot for its unused plots), where not
+    imported yet: their import alone costs a second here."""
+    for name in names:
+        if name not in sys.modules:
+            monkeypatch.setitem(sys.modules, name, types.SimpleNamespace(**attrs))
+
+
+def _snow_reference(monkeypatch, tmp_path, sensor):
+    """Robo3D's snow simulation, unmodified, in a temporary copy laid out as it reads its
+    files: (module, the folder of its particle files, the folder to call it from).
+    SemanticKITTI's reads npy/ and ./calib next to simulation.py; nuScenes' reads npy/
+    and calib/ three folders up. Its noise-level fit gets numpy < 1.23's reading of its bin
+    centres (test_wet_ground_equals_robo3d)."""
+    from scipy.stats import linregress
+
+    folder = _robo3d("semantickitti_c" if sensor == C.KITTI else "nuscenes_c") / "snow"
+    if sensor == C.KITTI:
+        code = tmp_path / "snow"
+        npy = code / "npy"
+    else:
+        code = tmp_path / "nuscenes_c" / "snow"
+        npy = tmp_path / "npy"
+        shutil.copytree(folder / "calib", tmp_path / "calib")
+        monkeypatch.setitem(sys.modules, "nuscenes", _fake_nuscenes("x"))
+    shutil.copytree(folder, code)
+    npy.mkdir()
+    _stub_unused(monkeypatch, "sklearn", "sklearn.linear_model", RANSACRegressor=None)
+    ref = _load(code / "simulation.py", f"robo3d_snow_{sensor}")
+    monkeypatch.setattr(ref, "linregress", lambda x, y: linregress(np.ravel(x), np.ravel(y)))
+    return ref, npy, code
+
+
+@pytest.mark.parametrize(("sensor", "severity"), [(C.KITTI, "heavy"), (C.NUSCENES, "light")])
+def test_snow_equals_robo3d_given_the_same_flakes(
+    monkeypatch, tmp_path, kitti_scan, nuscenes_scan, sensor, severity
+):
+    """Robo3D's `augment` on a crop of the real scan (+-3 / +-8 deg azimuth, every beam), reading
+    64 particle files of our drawing (`gunn_<rain>_<occupancy>_<k>.npy`, float64 (M, 3));
+    its beam-to-file shuffle replayed from its seed: our snow, given those flakes, gives
+    the same points, intensities and labels. Tolerance: float32 rounding (rtol = atol =
+    1e-6); our flake tangents (centre +- arcsin(r / d)) and line distances differ from its
+    formulas in the last bits of float64, far below that. nuScenes: its fifth column
+    holds its 0 / 1 / 2 outcome where ours keeps the ring; its 2 is our snow label."""
+    ref, npy, cwd = _snow_reference(monkeypatch, tmp_path, sensor)
+    points, raw = kitti_scan if sensor == C.KITTI else nuscenes_scan
+    points, raw = _crop(points, raw, SNOW_CROP_DEG[sensor])
+    rate, velocity = C.severity_params("snow", severity, sensor)
+    occ, rain = snow_lib.occupancy(rate, velocity), snow_lib.rainfall_rate(rate, velocity)
+    prefix = f"gunn_{rain}_{occ}"
+    rng = np.random.default_rng(3)
+    reach = np.radians(SNOW_CROP_DEG[sensor]) + 0.01
+    for k in range(snow_lib.NUM_LASERS):
+        flakes = snow_lib.sample_particles(rng, occ, rain, radius=SNOW_TEST_RADIUS)
+        phi = np.arctan2(flakes[:, 1], flakes[:, 0])
+        spread = np.arcsin(flakes[:, 2] / np.hypot(flakes[:, 0], flakes[:, 1]))
+        np.save(npy / f"{prefix}_{k + 1}.npy", flakes[np.abs(phi) < reach + spread])
+    # As its __main__ reads them: SemanticKITTI uint32 & 0xFFFF, nuScenes lidarseg uint8.
+    label = raw.astype(np.uint32) & 0xFFFF if sensor == C.KITTI else raw.astype(np.uint8)
+    ref.random.seed(SCRIPT_SEED)
+    monkeypatch.setattr(multiprocessing.Process, "start", _no_processes)
+    faulthandler.dump_traceback_later(SCRIPT_TIMEOUT_S, exit=True)
+    try:
+        with _in_dir(cwd):
+            stats, ref_pts, ref_lab = ref.augment(
+                points.copy(), label.reshape(-1, 1),
+                particle_file_prefix=prefix, beam_divergence=snow_lib.BEAM_DIVERGENCE_DEG,
+                shuffle=True, show_progressbar=False, noise_floor=snow_lib.NOISE_FLOOR,
+            )  # fmt: skip
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+    order = list(range(snow_lib.NUM_LASERS))
+    random.Random(SCRIPT_SEED).shuffle(order)
+    flakes = {c: np.load(npy / f"{prefix}_{order[c] + 1}.npy") for c in order}
+    ours_pts, ours_lab = C.snow(points, _train_ids(raw, sensor), None, rate, velocity,
+                                sensor=sensor, particles=flakes)  # fmt: skip
+    ref_lab = ref_lab.reshape(-1)
+    snow_id = 22 if sensor == C.KITTI else 42
+    num_attenuated, num_removed, _ = stats
+    # Every outcome occurs: snow returns, new intensities, returns lost.
+    assert (ref_lab == snow_id).sum() > 20 and num_attenuated > 20 and num_removed > 20
+    expect = ref_pts[:, :4].copy()
+    if sensor == C.KITTI:
+        expect[:, 3] = expect[:, 3] / 255  # as its __main__ writes the file
+    else:
+        np.testing.assert_array_equal(ref_pts[:, 4] == 2, ref_lab == snow_id)
+        assert set(np.unique(ours_pts[:, 4])) <= set(np.unique(points[:, 4]))
+    assert ours_pts.shape[0] == ref_pts.shape[0]
+    np.testing.assert_allclose(ours_pts[:, :4], expect.astype(np.float32), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(ours_lab, _train_ids(ref_lab, sensor))
+    print(f"{sensor} {severity}: {points.shape[0]} points -> {ours_pts.shape[0]}, max |diff| "
+          f"{np.abs(ours_pts[:, :4] - expect.astype(np.float32)).max():.3g}")  # fmt: skip
+
+
+def test_snow_flakes_follow_robo3d_dart_throwing(monkeypatch):
+    """Our batched dart throwing against Robo3D's one-by-one `dart_throwing` (Gunn-Marshall
+    diameters) in a 15 m disk, 4 seeds each, light and heavy: no flake overlaps another
+    or covers the sensor, both cover the occupancy's area to within one flake, flake
+    counts agree within 25 % (a count's spread is ~7-10 % here), and the disk radii and
+    the centres' ranges pass a two-sample KS test at p > 1e-3."""
+    from scipy.stats import ks_2samp
+
+    if "matplotlib.pyplot" not in sys.modules:
+        _stub_unused(monkeypatch, "matplotlib.pyplot")
+        _stub_unused(monkeypatch, "matplotlib", pyplot=sys.modules["matplotlib.pyplot"])
+    ref = _load(_robo3d("semantickitti_c") / "snow" / "sampling.py", "robo3d_snow_sampling")
+    radius = 15.0
+    for severity in ("light", "heavy"):
+        rate, velocity = C.severity_params("snow", severity, C.KITTI)
+        occ, rain = snow_lib.occupancy(rate, velocity), snow_lib.rainfall_rate(rate, velocity)
+        assert occ == ref.compute_occupancy(rate, velocity)
+        assert rain == pytest.approx(ref.snowfall_rate_to_rainfall_rate(rate, velocity), rel=1e-15)
+        theirs = [ref.dart_throwing(occ, rain, radius, np.random.default_rng(s), "gunn")
+                  for s in range(4)]  # fmt: skip
+        ours = [snow_lib.sample_particles(np.random.default_rng(10 + s), occ, rain, radius)
+                for s in range(4)]  # fmt: skip
+        target = occ * np.pi * radius**2
+        for flakes in ours + theirs:
+            area = np.pi * flakes[:, 2] ** 2
+            assert target <= area.sum() < target + area[-1]
+            assert (flakes[:, 0] ** 2 + flakes[:, 1] ** 2 > flakes[:, 2] ** 2).all()
+            assert snow_lib._overlaps(flakes)[0].size == 0
+        n_ours, n_theirs = np.mean([len(f) for f in ours]), np.mean([len(f) for f in theirs])
+        assert abs(n_ours / n_theirs - 1) < 0.25
+        a, b = np.concatenate(ours), np.concatenate(theirs)
+        assert ks_2samp(a[:, 2], b[:, 2]).pvalue > 1e-3
+        assert ks_2samp(np.hypot(a[:, 0], a[:, 1]), np.hypot(b[:, 0], b[:, 1])).pvalue > 1e-3
+
+
+def test_snow_is_deterministic_per_seed(kitti_scan):
+    """Drawn flakes: the same (seed, scan, severity) gives the same copy, another scan index
+    another one; the moved points are snow returns (ignore). Four beams of the scan: one
+    flake draw per beam present."""
+    points, raw = kitti_scan
+    labels = _train_ids(raw, C.KITTI)
+    beams = snow_lib.kitti_channels(points)
+    keep = (beams >= 30) & (beams < 34)
+    points, labels = points[keep], labels[keep]
+    a = C.corrupt(points, labels, "snow", "heavy", C.corruption_rng(0, 3, "snow", "heavy"))
+    b = C.corrupt(points, labels, "snow", "heavy", C.corruption_rng(0, 3, "snow", "heavy"))
+    c = C.corrupt(points, labels, "snow", "heavy", C.corruption_rng(0, 4, "snow", "heavy"))
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert a[0].shape != c[0].shape or not np.array_equal(a[0], c[0])
+    # The points that moved (to a flake) are exactly the snow returns, and there are some.
+    moved = ~_rows_in(a[0][:, :3], points[:, :3])
+    assert moved.sum() > 5 and (a[1][moved] == C.IGNORE).all()
+
+
+def _rows_in(rows, table):
+    view = np.dtype((np.void, rows.dtype.itemsize * rows.shape[1]))
+    rows, table = np.ascontiguousarray(rows).view(view), np.ascontiguousarray(table).view(view)
+    return np.isin(rows, table)[:, 0]

@@ -90,9 +90,9 @@ def test_robustness_mode_on_trained_run(on_the_fly, capsys):
     clean = evaluation.evaluate(predictor, cfg.data, "val", progress=False)
     # The one evaluator: the clean row is --mode=eval's number to the last digit.
     assert result["clean_miou"] == 100.0 * clean["point_miou"]
-    scored = set(result["corruptions"])
-    assert scored == set(C.CORRUPTIONS) - {"snow"} and "snow" in result["not_scored"]
-    assert not result["complete"]
+    # All 8 generated: Robo3D's mCE / mRR, without the partial-table note.
+    assert list(result["corruptions"]) == list(C.CORRUPTIONS) and not result["not_scored"]
+    assert result["complete"]
     for c, v in result["corruptions"].items():
         assert set(v["severities"]) == set(C.SEVERITIES)
         assert v["miou"] == pytest.approx(np.mean(list(v["severities"].values())))
@@ -107,15 +107,18 @@ def test_robustness_mode_on_trained_run(on_the_fly, capsys):
     stem = f"robustness_{result['settings']['split']}"
     written = json.loads((workdir / "eval" / f"{stem}.json").read_text())
     assert written["mCE"] == result["mCE"] and written["table"] == result["table"]
-    assert "mCE" in result["table"] and "not Robo3D's mCE" in result["table"]
+    assert "mCE" in result["table"] and "not Robo3D's mCE" not in result["table"]
+    # A partial run (eval.robustness_corruptions a subset) still says so.
+    seven = {c: v for c, v in result["corruptions"].items() if c != "snow"}
+    partial = {**result, "complete": False, "corruptions": seven}
+    assert "(over 7 of 8: not Robo3D's mCE)" in robustness.table(partial)
     assert (workdir / "eval" / "viz" / "corruptions.png").stat().st_size > 10000
 
 
 @pytestmark_group
 def test_released_layout_reads_as_the_generated_copies(on_the_fly, tmp_path):
     """A released-layout copy written from our generated copies (noise labels written as
-    Robo3D's raw ids 21 / 22 / 23; snow as the clean scans) scores as the generated run,
-    and with all 8 present the result is complete."""
+    Robo3D's raw ids 21 / 22 / 23) scores as the generated run, complete with all 8."""
     cfg, workdir, generated = on_the_fly
     ds = datasets.get(cfg.data.dataset)
     records = ds.scan_records(cfg.data, "val")
@@ -127,9 +130,7 @@ def test_released_layout_reads_as_the_generated_copies(on_the_fly, tmp_path):
             (out / "velodyne").mkdir(parents=True)
             (out / "labels").mkdir()
             for i, rec in enumerate(records):
-                scan = ds.load(rec)
-                if c != "snow":
-                    scan = robustness.corrupted_loader(ds, c, s, 0)(i, rec)
+                scan = robustness.corrupted_loader(ds, c, s, 0)(i, rec)
                 pts, sem = scan["points"], scan["semantic"]
                 raw = inv[sem].astype(np.uint32)
                 raw[sem == 0] = np.array([0, 21, 22, 23], np.uint32)[
@@ -141,6 +142,7 @@ def test_released_layout_reads_as_the_generated_copies(on_the_fly, tmp_path):
     released = robustness.evaluate_robustness(predictor, cfg.data, "val", root=root,
                                               progress=False)  # fmt: skip
     assert released["complete"] and released["clean_miou"] == generated["clean_miou"]
+    assert list(released["corruptions"]) == list(generated["corruptions"])
     for c, v in generated["corruptions"].items():
         assert released["corruptions"][c]["severities"] == pytest.approx(v["severities"])
     print(released["table"])

@@ -14,18 +14,18 @@ Every corruption is a pure numpy function (points, labels, rng) -> (points, labe
 
 Label rules (Robo3D's): dropped points leave with their labels; points turned into noise
 (fog and snow returns, crosstalk) become 0 (ignore: Robo3D writes raw ids outside the
-learning map, 21 / 22 / 23 for SemanticKITTI and 41 / 43 for nuScenes); moved points keep
-theirs. `corrupt(...)` applies one corruption at a severity; `corruption_rng` gives the
+learning map, 21 / 22 / 23 for SemanticKITTI and 41 / 42 / 43 for nuScenes); moved points
+keep theirs. `corrupt(...)` applies one corruption at a severity; `corruption_rng` gives the
 generator of one (seed, scan, corruption, severity), which makes every corrupted copy
-deterministic. Snow (Hahner et al., CVPR 2022: beams traced through pre-sampled snowflake
-disks) is not implemented: `corrupt` raises NotImplementedError for it, and
-`AUGMENTATIONS` lists the seven it generates.
+deterministic. Snow's physics (Hahner et al., CVPR 2022: beams traced through sampled
+snowflake disks) is in data/snow.py, fog's and wet ground's in data/weather.py.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from rangeformer_jax.data import snow as snow_lib
 from rangeformer_jax.data import weather
 
 CORRUPTIONS = (
@@ -39,8 +39,8 @@ CORRUPTIONS = (
     "cross_sensor",
 )
 SEVERITIES = ("light", "moderate", "heavy")
-# Those `corrupt` can generate (snow is not implemented: its released copies can be read).
-AUGMENTATIONS = tuple(c for c in CORRUPTIONS if c != "snow")
+# Those `corrupt` can generate: all eight.
+AUGMENTATIONS = CORRUPTIONS
 KITTI, NUSCENES = "semantic_kitti", "nuscenes"
 
 # Severity parameters (light, moderate, heavy), from Robo3D's generator scripts (their
@@ -284,13 +284,6 @@ def fog(
     return out.astype(np.float32), labels
 
 
-def _linregress(x, y):
-    from scipy.stats import linregress
-
-    fit = linregress(x, y)
-    return fit[0], fit[1]
-
-
 def wet_ground(
     points,
     labels,
@@ -324,21 +317,10 @@ def wet_ground(
     cos = np.cos(angle)
     normalized = planes[:, 3] / cos
     distance = np.linalg.norm(planes[:, :3], axis=1)
-    w, h = _linregress(distance, normalized)
+    w, h = weather.linregress(distance, normalized)
     output_power = power_factor * (w * distance + h)
     low = 5 if sensor == KITTI else 0
-    hist, xedges, yedges = np.histogram2d(
-        distance, normalized, bins=(50, 2555), range=((10, 70), (low, np.abs(np.max(normalized))))
-    )
-    hist[hist == 0] = len(planes)
-    # One of the two emptiest-after-filling (lowest-count) intensity bins of each range
-    # bin, as the model picks it.
-    lowest = np.argpartition(hist, 2, axis=1)[:, 0]
-    min_vals = yedges[lowest]
-    rows = np.where(min_vals > 5)
-    min_vals = min_vals[rows]
-    centres = (xedges[rows[0]] + xedges[rows[0] + 1]) / 2
-    pw, ph = _linregress(centres, min_vals) if len(min_vals) > 3 else (w, h)
+    pw, ph = weather.noise_level_fit(distance, normalized, low, (w, h))
     threshold = noise_floor * (pw * distance + ph) * cos
     reflectivity = planes[:, 3] / cos / output_power
     ts, tp = weather.wet_ground_transmittance(angle, np.clip(reflectivity, 0.05, 1))
@@ -356,6 +338,50 @@ def wet_ground(
     return out.astype(np.float32), out_labels
 
 
+def snow(
+    points,
+    labels,
+    rng,
+    snowfall_rate: float = 0.5,
+    terminal_velocity: float = 2.0,
+    sensor: str = KITTI,
+    particles=None,
+):
+    """Snowfall (Hahner et al. 2022, data/snow.py): each beam traced through its plane's
+    snowflakes; a beam whose power peaks at a flake moves its point there and the point
+    becomes snow (ignore); one that still peaks at its point takes the new intensity; every
+    non-snow return below the noise level (fitted on the ground points; no cut with fewer
+    than 3) is lost.
+
+    Beams: SemanticKITTI's from `snow.kitti_channels`, nuScenes' from the ring column
+    (kept as it is). `particles` {beam: (M, 3) x, y, radius} overrides the draw; else
+    each beam present gets its own flakes from `rng` (`snow.sample_particles`), beams in
+    increasing order. nuScenes intensities stay in 0-255 (new ones are integers)."""
+    points, labels = _check(points, labels)
+    if sensor == KITTI:
+        channel = snow_lib.kitti_channels(points)
+        # Robo3D's array holds the beam column: float64, remission scaled to 0-255.
+        work = points.astype(np.float64)
+        intensity = work[:, 3] * 255
+    else:
+        channel = points[:, 4].astype(np.int64)
+        work = points
+        intensity = points[:, 3]
+    if particles is None:
+        rain = snow_lib.rainfall_rate(snowfall_rate, terminal_velocity)
+        occ = snow_lib.occupancy(snowfall_rate, terminal_velocity)
+        beams = [int(c) for c in np.unique(channel) if 0 <= c < snow_lib.NUM_LASERS]
+        particles = {c: snow_lib.sample_particles(rng, occ, rain) for c in beams}
+    ground = np.isin(labels, _GROUND[sensor])
+    xyz, new_i, is_snow, keep = snow_lib.simulate(work[:, :3], intensity, channel, ground,
+                                                  particles)  # fmt: skip
+    out = points.astype(np.float64)
+    out[:, :3] = xyz
+    out[:, 3] = new_i / 255 if sensor == KITTI else new_i
+    labels[is_snow] = IGNORE
+    return out[keep].astype(np.float32), labels[keep]
+
+
 # ----------------------------------------------------------------------------- dispatch
 
 
@@ -369,9 +395,8 @@ def corrupt(points, labels, corruption: str, severity: str, rng, sensor: str = K
             points, labels, water_height=param[0], noise_floor=param[1], sensor=sensor
         )
     if corruption == "snow":
-        raise NotImplementedError(
-            "snow: the snowfall simulation (Hahner et al., CVPR 2022) is not implemented yet"
-        )
+        return snow(points, labels, rng, snowfall_rate=param[0], terminal_velocity=param[1],
+                    sensor=sensor)  # fmt: skip
     if corruption == "motion_blur":
         return motion_blur(points, labels, rng, trans_std=param, sensor=sensor)
     if corruption == "beam_missing":

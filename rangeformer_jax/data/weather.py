@@ -112,3 +112,30 @@ def wet_ground_transmittance(angle: np.ndarray, rho: np.ndarray, n_air=1.0003, n
     ts = tas * rho * tws / (1 - rho * rws)
     tp = tap * rho * twp / (1 - rho * rwp)
     return ts, tp
+
+
+def linregress(x, y) -> tuple[float, float]:
+    """(slope, intercept) of the least-squares line (scipy.stats.linregress)."""
+    from scipy.stats import linregress as _linregress
+
+    fit = _linregress(x, y)
+    return fit[0], fit[1]
+
+
+def noise_level_fit(distance, normalized, low: float, fallback) -> tuple[float, float]:
+    """(slope, intercept) over range of the sensor's noise level, estimated from ground
+    returns (Hahner et al. 2022, wet-ground model): per 1.2 m range bin of 10-70 m, the
+    lowest occupied intensity bin of 2555 between `low` and the largest normalized
+    intensity, fitted linearly where above 5; `fallback` with 3 or fewer such bins."""
+    hist, xedges, yedges = np.histogram2d(
+        distance, normalized, bins=(50, 2555), range=((10, 70), (low, np.abs(np.max(normalized))))
+    )
+    hist[hist == 0] = len(distance)
+    # One of the two emptiest-after-filling (lowest-count) intensity bins of each range
+    # bin, as the model picks it.
+    lowest = np.argpartition(hist, 2, axis=1)[:, 0]
+    min_vals = yedges[lowest]
+    rows = np.where(min_vals > 5)
+    min_vals = min_vals[rows]
+    centres = (xedges[rows[0]] + xedges[rows[0] + 1]) / 2
+    return linregress(centres, min_vals) if len(min_vals) > 3 else fallback
