@@ -15,9 +15,8 @@ is trained per seed three ways, the same steps each:
 and each model goes through `robustness.evaluate_robustness` on the demo's validation
 scans (the one evaluator; corrupted copies generated on the fly with seed 0): clean
 mIoU, mCE against the same seed's `none` model (Robo3D's CE with that model as the
-baseline) and mRR. Snow is not generated (data/corruptions.py), so mCE / mRR are over the
-other 7 corruptions. Prints mean ± standard deviation over the seeds (the spread: one
-number per seed, shown too).
+baseline) and mRR, over Robo3D's 8 corruptions. Prints mean ± standard deviation over
+the seeds (the spread: one number per seed, shown too).
 """
 
 from __future__ import annotations
@@ -115,7 +114,7 @@ def main(argv=None) -> int:
     print(f"tiny RangeFormer, {args.steps} steps of batch 2 at 32x256 on the synthetic demo "
           f"scenes, seeds {args.seeds};")  # fmt: skip
     print("robustness on the 4 demo validation scans, corruptions generated on the fly (seed 0),")
-    print("7 of Robo3D's 8 corruptions (snow not generated); mCE against each seed's `none` run\n")
+    print("Robo3D's 8 corruptions; mCE against each seed's `none` run\n")
     spread = "mean ± std over seeds" if n > 1 else "one seed"
     print(f"| variant | clean mIoU % | mCE % | mRR % | train s | ({spread}) |")
     print("|---|---|---|---|---|---|")
