@@ -127,7 +127,9 @@ def test_whole_loss_gradient_equals_float64_central_differences(batches):
             "offset": jnp.asarray(rng.normal(size=(*label.shape, 2))),
         }
         args = (v["params"], outs)
-        grads = jax.grad(loss, argnums=(0, 1))(*args)
+        # Jitted: run op by op, the whole loss dispatches thousands of float64 ops 7 times.
+        grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(*args)
+        loss = jax.jit(loss)
         leaves, tree = jax.tree.flatten(args)
         for seed in range(3):
             r = np.random.default_rng(seed + 10)
