@@ -27,7 +27,8 @@ the others, the rest skipped once ``--budget-s`` is spent:
    (float32; bfloat16 weights and input). The paper reports 37 ms per 64x2048 scan.
 4. ``grad``: parameter gradients of the ``tiny`` model at 64x512, GPU ("highest") vs CPU.
 5. ``peers``: FIDNet and CENet (ours) against their PyTorch originals on the same GPU at
-   64x2048, batch 1: forward and forward+backward (benchmarks/peers.py).
+   64x2048, batch 1: forward and forward+backward (benchmarks/peers.py; ``--quick``:
+   FIDNet alone).
 6. ``loop``: the training loop (``train.run_steps``: data, transfer, metrics, logging,
    checkpoints) against its compiled step alone, the demo's config, 50 steps x 3 rounds
    alternated (target: within 3%).
@@ -64,6 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from benchmarks import aot
+from rangeformer_jax import models
 from rangeformer_jax.models import convert, numerics
 from rangeformer_jax.models.rangeformer import VARIANTS, RangeFormer, get_model
 
@@ -80,8 +82,9 @@ def _precision(name: str | None):
 
 
 def _init(model, h, w, channels=6):
-    rng = {"params": jax.random.key(0), "dropout": jax.random.key(1)}
-    return jax.jit(lambda x: model.init(rng, x, train=False))(jnp.zeros((1, h, w, channels)))
+    # (one init program per model for every section: models.reused)
+    key = jax.random.key
+    return models.init_variables(model, key(0), key(1), (1, h, w, channels))
 
 
 def parity(a) -> dict:
@@ -368,7 +371,7 @@ def peer_networks(a) -> dict:
 
     device = "cuda" if jax.default_backend() == "gpu" and torch.cuda.is_available() else "cpu"
     h, w = a.peer_size
-    rows = [r for net in peers.FILES for r in peers.bench(net, h, w, a.reps, device)]
+    rows = [r for net in a.peer_networks for r in peers.bench(net, h, w, a.reps, device)]
     return {"device": device, "rows": rows}
 
 
@@ -485,6 +488,7 @@ def main(argv=None) -> int:
         # float32 without remat: on a CPU the bf16 + remat step compiles three times longer
         a.train_policy = ("float32", False)
         a.peer_size = (16, 64)
+        a.peer_networks = ("fidnet",)  # the same harness runs CENet: one network shows it
         a.loop_steps, a.loop_rounds = 2, 1
     else:
         a.variant, a.grad_variant, a.parity_size = "base", "tiny", (64, 512)
@@ -492,6 +496,7 @@ def main(argv=None) -> int:
         a.train_settings = [("STR Z=5", 1920, 5), ("full width", 2048, 1)]
         a.train_policy = ("bfloat16", True)  # the paper-scale configs' dtype and remat
         a.peer_size = (64, 2048)
+        a.peer_networks = ("fidnet", "cenet")
         a.loop_steps, a.loop_rounds = 50, 3
     names = [n for n in a.only.split(",") if n] or list(SECTIONS)
     bad = [n for n in names if n not in SECTIONS]
