@@ -271,9 +271,6 @@ def subprocess_env(devices: int = 8) -> dict:
     env["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1"
     env["JAX_COMPILATION_CACHE_DIR"] = str(REPO / ".pytest_cache" / "jax_cache")
     env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.2"
-    # A program the cache misses is compiled by process 0 alone and sent to the others
-    # (jax's coordination service), not compiled by every process of a run on 2 cores.
-    env["JAX_SHARE_BINARY_BETWEEN_HOSTS"] = "1"
     return env
 
 
