@@ -138,7 +138,7 @@ def _init_program(model, shape: tuple[int, ...], top_level: bool):
     return jax.jit(init, compiler_options=RUN_ONCE_OPTIONS if top_level else None)
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=32)  # the latest 32: compiled programs are held
 def _reused(build, *key):
     return build(*key)
 
