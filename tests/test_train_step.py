@@ -363,3 +363,33 @@ def test_distributed_options_from_the_config_then_the_environment():
         distributed.options(config_lib.mesh_config(), {**env, "JAX_PROCESS_ID": "4"})
     with pytest.raises(distributed.DistributedError, match="expected HOST:PORT"):
         distributed.options(config_lib.mesh_config(), {"JAX_COORDINATOR_ADDRESS": "h:port"})
+
+
+def test_equal_settings_reuse_one_jitted_program_and_others_do_not():
+    """make_forward / make_optimizer / make_train_step give the function already built for
+    equal settings (a second run or Predictor traces nothing again), a new one for any
+    setting that changes the program."""
+    c = small_config()
+    c.mesh.data = 1
+    model, mesh = models.build(c.model), train.make_mesh(c)
+    assert models.make_forward(models.build(c.model)) is models.make_forward(model)
+    other = c.copy_and_resolve_references()
+    other.model.dtype = "bfloat16"
+    assert models.make_forward(models.build(other.model)) is not models.make_forward(model)
+    assert models.make_forward(model, "onednn") is not models.make_forward(model, "xla")
+    tx = train.make_optimizer(c, 10)
+    assert train.make_optimizer(c.copy_and_resolve_references(), 10) is tx
+    assert train.make_optimizer(c, 11) is not tx  # the schedule's length is in the program
+    other = c.copy_and_resolve_references()
+    other.optim.learning_rate = 0.1
+    assert train.make_optimizer(other, 10) is not tx
+    shardings = jax.tree.map(
+        lambda _: jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()),
+        jax.eval_shape(lambda: train.init_state(model, tx, jax.random.key(0), (1, 16, 64, 6))),
+    )
+    step = train.make_train_step(c, model, tx, mesh, shardings)
+    assert train.make_train_step(c, models.build(c.model), tx, mesh, shardings) is step
+    other = c.copy_and_resolve_references()
+    other.loss.lovasz_weight = 0.5 + float(c.loss.lovasz_weight)
+    assert train.make_train_step(other, model, tx, mesh, shardings) is not step
+    assert train.make_train_step(c, model, train.make_optimizer(c, 11), mesh, shardings) is not step
