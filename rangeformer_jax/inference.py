@@ -45,6 +45,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import queue
+import threading
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -55,6 +57,7 @@ import numpy as np
 
 from rangeformer_jax import checkpoint, models
 from rangeformer_jax import config as config_lib
+from rangeformer_jax import inference_device as device
 from rangeformer_jax import postprocess as pp
 from rangeformer_jax.data import datasets, pipeline, projection
 from rangeformer_jax.data.labels import IGNORE_ID
@@ -65,6 +68,7 @@ log = logging.getLogger("rangeformer_jax")
 POSTPROCESS = ("none", "knn", "nla")
 FIT_CHECKS = ("warn", "strict", "off")
 BACKENDS = ("xla", "onnxruntime")
+PATHS = ("numpy", "device")  # where rasterization and post-processing run (module docstring)
 
 
 class SensorFitError(Exception):
@@ -95,6 +99,7 @@ class Options:
     backend: str = "xla"  # xla | onnxruntime (BACKENDS)
     cpu_fusion: str | None = None  # XLA CPU library fusions; None = the default
     tta_transforms: tuple | None = None  # explicit [(mat 3x3, shift 3)] list (tests)
+    path: str = "numpy"  # numpy | device (PATHS): host numpy stages, or one device program
 
     def settings(self) -> dict:
         """The options that decide a score, for records (JSON-able)."""
@@ -135,6 +140,10 @@ def _check_options(o: Options, width: int) -> None:
         raise ValueError(f"knn_rule={o.knn_rule!r}: choose one of {pp.KNN_RULES}")
     if o.backend not in BACKENDS:
         raise ValueError(f"backend={o.backend!r}: choose one of {BACKENDS}")
+    if o.path not in PATHS:
+        raise ValueError(f"path={o.path!r}: choose one of {PATHS}")
+    if o.path == "device" and o.backend != "xla":
+        raise ValueError(f"path='device' runs the xla backend's forward, not {o.backend!r}")
     if o.dtype is not None:
         model_options.resolve_policy(o.dtype)
         if o.backend == "onnxruntime" and model_options.resolve_policy(o.dtype) != "float32":
@@ -178,9 +187,13 @@ def tta_transforms(
 
 
 def _apply_transform(points: np.ndarray, transform) -> np.ndarray:
+    """xyz @ mat + shift with one rounding order, x m0j + y m1j + z m2j + tj summed left to
+    right (a matmul's order is its library's), which the device path repeats exactly."""
     mat, shift = (np.asarray(a, np.float32) for a in transform)
     out = np.array(points, np.float32, copy=True)
-    out[:, :3] = out[:, :3] @ mat + shift
+    x, y, z = (np.ascontiguousarray(points[:, c], np.float32) for c in range(3))
+    for j in range(3):
+        out[:, j] = x * mat[0, j] + y * mat[1, j] + z * mat[2, j] + shift[j]
     return out
 
 
@@ -212,14 +225,15 @@ class Prediction:
     record: the identity vote's evaluation record (with the ground truth when given).
     pred_views: [V,H,W'] int32 argmax of the identity vote's views.
     outputs: the identity vote's model outputs (logits, and heatmap / offset when panoptic).
+      On the device path (path="device") record and pred_views are None, outputs empty.
     proba: (N, C) vote-averaged probabilities (when asked for or with several votes).
     instance: (N,) int32 instance ids, 0 = none (panoptic models).
     fit: `projection.sensor_fit` of the scan, with its "problems" (None: fit_check off).
     """
 
     labels: np.ndarray
-    record: pipeline.EvalRecord
-    pred_views: np.ndarray
+    record: pipeline.EvalRecord | None
+    pred_views: np.ndarray | None
     outputs: dict
     proba: np.ndarray | None = None
     instance: np.ndarray | None = None
@@ -454,6 +468,18 @@ class Predictor:
         else:
             ring = None
         fit = None if opts.fit_check == "off" else self.check_fit(points, opts, source, ring)
+        if opts.path == "device":
+            if semantic is not None or instance is not None:
+                raise ValueError(
+                    "path='device' gives labels, not the record that pixel scores need: "
+                    "predict with ground truth on path='numpy'"
+                )
+            if group_instances is None and self.panoptic or group_instances:
+                raise ValueError(
+                    "path='device' does not group instances: panoptic predictions run on "
+                    "path='numpy' (or pass group_instances=False)"
+                )
+            return self._predict_device(points, ring, opts, want_proba, fit)
         t0 = time.perf_counter()
         records = self.rasterize(points, opts, semantic, instance, ring)
         t1 = time.perf_counter()
@@ -492,6 +518,145 @@ class Predictor:
         t3 = time.perf_counter()
         self.last_timing = {"rasterize": t1 - t0, "forward": t2 - t1, "postprocess": t3 - t2}
         return result
+
+    # ------------------------------------------------------------------ device path
+
+    def device_spec(self, opts: Options, want_proba: bool = False) -> device.Spec:
+        """The static description of the device program for `opts`."""
+        d = self.config.data
+        mean, std = datasets.normalization(d)
+        freq = np.asarray(self.label_set.frequencies, np.float64).copy()
+        freq[IGNORE_ID] = -1.0
+        return device.Spec(
+            height=int(d.height), width=int(d.width), fov_up=float(d.fov_up),
+            fov_down=float(d.fov_down), rows_by_ring=self.rows == "ring",
+            mean=tuple(float(x) for x in mean), std=tuple(float(x) for x in std),
+            num_classes=self.num_classes, num_sub=int(opts.num_sub),
+            str_views=int(opts.str_views), postprocess=opts.postprocess, knn_k=int(opts.knn_k),
+            knn_window=int(opts.knn_window), knn_sigma=float(opts.knn_sigma),
+            knn_cutoff=None if opts.knn_cutoff is None else float(opts.knn_cutoff),
+            knn_rule=opts.knn_rule, nla_window=int(opts.nla_window),
+            votes=int(opts.tta_votes), votes_per_batch=int(opts.votes_per_batch),
+            fallback_class=int(np.argmax(freq)), want_proba=bool(want_proba),
+        )  # fmt: skip
+
+    def device_program(self, opts: Options, want_proba: bool = False):
+        """The jitted scan-to-labels program (`inference_device.build_program`) for
+        `opts`, built once per spec and forward setting (it compiles once per bucket)."""
+        spec = self.device_spec(opts, want_proba)
+        policy = model_options.resolve_policy(opts.dtype) if opts.dtype is not None else None
+        key = ("device", spec, policy, model_options.check_cpu_fusion(opts.cpu_fusion))
+        if key not in self._forwards:
+            model = self.model
+            if policy is not None:
+                compute, operands = model_options.POLICIES[policy]
+                model = model.clone(dtype=compute, matmul_dtype=operands)
+            self._forwards[key] = device.build_program(model, spec, key[3])
+        return self._forwards[key]
+
+    def device_transforms(self, opts: Options) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(mats [T,3,3], shifts [T,3], moved [T] bool) of the TTA votes: the program's
+        inputs; vote 0 keeps the points as they are unless the transforms are explicit."""
+        transforms = opts.tta_transforms or tta_transforms(
+            opts.tta_votes, opts.tta_seed, opts.tta_jitter_std, opts.tta_jitter_clip
+        )
+        mats = np.stack([np.asarray(m, np.float32) for m, _ in transforms])
+        shifts = np.stack([np.asarray(t, np.float32) for _, t in transforms])
+        moved = np.ones(len(transforms), bool)
+        moved[0] = opts.tta_transforms is not None
+        return mats, shifts, moved
+
+    def device_inputs(self, points: np.ndarray, ring, opts: Options):
+        """(n, points [N_max,4], ring [N_max]) host arrays of one checked scan, padded to
+        its point bucket."""
+        n = points.shape[0]
+        n_max = int(math.ceil(max(n, 1) / opts.point_bucket) * opts.point_bucket)
+        return (n, *device.pad_inputs(points, ring, n_max))
+
+    def _predict_device(self, points, ring, opts: Options, want_proba: bool, fit) -> Prediction:
+        t0 = time.perf_counter()
+        program = self.device_program(opts, want_proba)
+        n, pts, rg = self.device_inputs(points, ring, opts)
+        tta = self.device_transforms(opts)
+        args = jax.device_put((pts, np.int32(n), rg, *tta))
+        t1 = time.perf_counter()
+        out = program(self.params, self.batch_stats, *args)
+        out = jax.block_until_ready(out)
+        t2 = time.perf_counter()
+        labels, proba = out if want_proba else (out, None)
+        labels = np.asarray(labels)[:n]
+        proba = None if proba is None else np.asarray(proba)[:n]
+        t3 = time.perf_counter()
+        self.last_timing = {"host": (t1 - t0) + (t3 - t2), "program": t2 - t1}
+        return Prediction(labels, None, None, {}, proba=proba, fit=fit)
+
+    def stream(self, scans, source: str | None = None, **overrides):
+        """Labels (N,) int32 of each scan of `scans`, in order, on the device path
+        (path="device"; semantic head only, as `__call__`): an iterable of points
+        (N, >=4) or of (points, ring) pairs (rows by ring). A thread checks, pads and
+        transfers scan k+1 while the program runs on scan k, and scan k+1's program is
+        dispatched before scan k's labels are read back, so the device never waits for
+        the host."""
+        opts = self.options(**{**overrides, "path": "device"})
+        program = self.device_program(opts)
+        tta = jax.device_put(self.device_transforms(opts))
+        ready: queue.Queue = queue.Queue(maxsize=2)
+        stop = threading.Event()
+        h = int(self.config.data.height)
+
+        def put(item) -> bool:
+            while not stop.is_set():
+                try:
+                    ready.put(item, timeout=0.1)
+                    return True
+                except queue.Full:
+                    continue
+            return False
+
+        def produce():
+            try:
+                for k, item in enumerate(scans):
+                    points, ring = item if isinstance(item, tuple) else (item, None)
+                    name = f"{source or 'scan'} {k}"
+                    points = _check_points(points)
+                    if self.rows == "ring":
+                        ring = datasets.require_ring(ring, name)
+                        try:
+                            projection.ring_rows(ring, h, points.shape[0])
+                        except ValueError as e:
+                            raise ValueError(f"{name}: {e}") from None
+                    else:
+                        ring = None
+                    if opts.fit_check != "off":
+                        self.check_fit(points, opts, name, ring)
+                    n, pts, rg = self.device_inputs(points, ring, opts)
+                    if not put((n, jax.device_put((pts, np.int32(n), rg)))):
+                        return
+                put(None)
+            except BaseException as e:  # handed to the consumer, raised there
+                put(e)
+
+        thread = threading.Thread(target=produce, name="predictor-stream", daemon=True)
+        thread.start()
+        pending = None
+        try:
+            while True:
+                item = ready.get()
+                if isinstance(item, BaseException):
+                    if pending is not None:  # the scans before the bad one come out first
+                        yield np.asarray(pending[1])[: pending[0]]
+                    raise item
+                if item is not None:
+                    n, (pts, n_dev, rg) = item
+                    out = program(self.params, self.batch_stats, pts, n_dev, rg, *tta)
+                if pending is not None:
+                    yield np.asarray(pending[1])[: pending[0]]
+                if item is None:
+                    return
+                pending = (n, out)
+        finally:
+            stop.set()
+            thread.join(timeout=10)
 
     def __call__(self, points: np.ndarray, ring=None, **overrides) -> np.ndarray:
         """(N,) int32 train ids of points (N, >=4) x, y, z, intensity (any N), from the

@@ -36,6 +36,7 @@ LAYERS = {
     "rangeformer_jax.distributed": 3,
     "rangeformer_jax.progress": 3,
     "rangeformer_jax.inference": 4,
+    "rangeformer_jax.inference_device": 4,
     "rangeformer_jax.export": 4,
     "rangeformer_jax.commands": 4,
     "rangeformer_jax.evaluation": 5,

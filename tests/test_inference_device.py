@@ -1,0 +1,174 @@
+"""The device path (inference_device: points to labels as one jitted program) against the
+numpy path (inference.Predictor's host stages), label for label.
+
+The trained `test` model of the session (conftest.trained_run: 16x64, RangePost 2 x STR 2
+views) labels the three real KITTI scans, a synthetic scan and an edge scan (duplicate
+points: equal depths in one pixel; NaN, infinite intensity, the origin, signed zeros,
+points above the field of view). Rows by ring run the real nuScenes scan through a
+one-hot "oracle" model (the class of a pixel from its channels), which both paths call
+through the same `model.apply`, so the stitching is tested without a second network.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from configs import nuscenes as nuscenes_config
+from rangeformer_jax import inference
+from rangeformer_jax import inference_device as device
+from rangeformer_jax.data import datasets, pipeline
+from rangeformer_jax.data import nuscenes as nu
+from rangeformer_jax.data import semantic_kitti as sk
+
+# The session's trained run is built once: its modules share a worker (--dist loadgroup).
+pytestmark = pytest.mark.xdist_group("trained_run")
+
+BUCKET = 131072  # every scan here in one point bucket: one compile per program
+
+
+@pytest.fixture(scope="module")
+def predictor(trained_run):
+    _, workdir, _ = trained_run
+    return inference.Predictor.from_workdir(workdir, fit_check="off", point_bucket=BUCKET)
+
+
+def _edge_scan(points: np.ndarray) -> np.ndarray:
+    """`points` with the projection's hard cases appended: exact duplicates (equal depths
+    in one pixel: the lowest index wins), NaN, infinite intensity, the origin, x = -0.0
+    (atan2's signed zero), straight up (clamped into row 0)."""
+    special = np.array(
+        [[np.nan, 1, 1, 0.5], [3, 4, 0, np.inf], [0, 0, 0, 0.2], [-0.0, 0.0, 1.0, 0.3],
+         [-0.0, 5.0, 0.0, 0.3], [0.0, 0.0, 40.0, 0.1], [2.0, -0.0, -30.0, 0.1]],
+        np.float32,
+    )  # fmt: skip
+    return np.concatenate([points[:4000], points[:500], special, points[4000:6000]])
+
+
+@pytest.fixture(scope="module")
+def scans(kitti_scans, synthetic_root):
+    syn = sk.read_scan(synthetic_root / "sequences" / "01" / "velodyne" / "000000.bin")
+    return [s[0] for s in kitti_scans] + [syn, _edge_scan(syn)]
+
+
+def test_projection_equals_eval_record(predictor, scans, nuscenes_scan_path):
+    """`inference_device.project` builds `pipeline.eval_record`'s arrays bit for bit, rows
+    by elevation (KITTI, edge scan: RangePost 3 x STR 2) and by ring (nuScenes, 32 rows)."""
+    kitti_data = predictor.data_config(BUCKET, predictor.defaults)
+    nus = nuscenes_config.get_config("variant=test").data
+    nus.width, nus.n_max = 64, 40960
+    raw = nu.read_scan(nuscenes_scan_path)
+    cases = [
+        (kitti_data, scans[0], None), (kitti_data, scans[-1], None),
+        (nus, raw[:, :4], raw[:, 4].astype(np.int32)),
+    ]  # fmt: skip
+    for data, pts, ring in cases:
+        spec = _spec(data, ring is not None, num_sub=3, str_views=2)
+        rec = pipeline.eval_record(pts, None, data, num_sub=3, str_views=2, ring=ring)
+        padded, rg = device.pad_inputs(pts, ring, int(data.n_max))
+        out = jax.jit(device.project, static_argnums=3)(padded, np.int32(len(pts)), rg, spec)
+        out = jax.device_get(out)
+        for key in ("range_image", "range", "proj_idx", "point_view", "point_v", "point_u",
+                    "point_range"):  # fmt: skip
+            np.testing.assert_array_equal(out[key], getattr(rec, key), err_msg=key)
+        np.testing.assert_array_equal(out["winner"], _winners(rec))
+    # the edge scan's duplicates lost to their originals (lowest index on equal depth)
+    one = pipeline.eval_record(scans[-1], None, kitti_data, num_sub=1, str_views=1)
+    assert _winners(one)[:500].any() and not _winners(one)[4000:4500].any()
+
+
+def _winners(rec) -> np.ndarray:
+    winner = np.zeros(rec.point_view.shape[0], bool)
+    winner[rec.proj_idx[rec.proj_idx >= 0]] = True
+    return winner
+
+
+def _spec(data, by_ring: bool, **kw) -> device.Spec:
+    mean, std = datasets.normalization(data)
+    return device.Spec(
+        height=int(data.height), width=int(data.width), fov_up=float(data.fov_up),
+        fov_down=float(data.fov_down), rows_by_ring=by_ring, mean=tuple(map(float, mean)),
+        std=tuple(map(float, std)), num_classes=20, **kw,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "options",
+    [dict(postprocess="knn"), dict(postprocess="nla"), dict(postprocess="knn", knn_rule="peer")],
+    ids=["knn", "nla", "knn-peer"],
+)
+def test_device_labels_equal_numpy(predictor, scans, options):
+    for pts in scans:
+        np.testing.assert_array_equal(predictor(pts, path="device", **options),
+                                      predictor(pts, **options))  # fmt: skip
+    assert predictor.device_program(predictor.options(**options))._cache_size() == 1
+
+
+def test_device_tta_votes_equal_numpy(predictor, scans):
+    """Three TTA votes (kNN's hard votes mixed with softmax votes): the vote-averaged
+    probabilities within float32 rounding (XLA's exp is not libm's), the labels equal."""
+    opts = dict(tta_votes=3, postprocess="knn")
+    for pts in (scans[0], scans[-1]):
+        p_np = predictor.predict_proba(pts, **opts)
+        p_dev = predictor.predict_proba(pts, path="device", **opts)
+        np.testing.assert_allclose(p_dev, p_np, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(predictor(pts, path="device", **opts), predictor(pts, **opts))
+
+
+def test_stream_yields_each_scans_device_labels(predictor, scans):
+    order = [scans[1], scans[-1], scans[0]]
+    streamed = list(predictor.stream(iter(order)))
+    assert len(streamed) == 3
+    for pts, lab in zip(order, streamed, strict=True):
+        np.testing.assert_array_equal(lab, predictor(pts))
+    # a bad scan stops the stream with an error naming it; the scans before it came out
+    out = []
+    with pytest.raises(ValueError, match="points must have shape"):
+        for lab in predictor.stream([scans[1], scans[1][:, :3]]):
+            out.append(lab)
+    assert len(out) == 1
+
+
+def test_device_path_refuses_what_it_does_not_do(predictor, scans):
+    pts = scans[1]
+    with pytest.raises(ValueError, match="ground truth"):
+        predictor.predict(pts, semantic=np.zeros(len(pts), np.int32), path="device")
+    with pytest.raises(ValueError, match="does not group instances"):
+        predictor.predict(pts, group_instances=True, path="device")
+    with pytest.raises(ValueError, match="xla backend"):
+        predictor(pts, path="device", backend="onnxruntime")
+    with pytest.raises(ValueError, match="path='gpu'"):
+        predictor(pts, path="gpu")
+
+
+class _OracleModel:
+    """One-hot logits from a pixel's own channels (occupied pixels: a class from its
+    normalised x and depth; empty: class 1), as a flax module's `apply` is called."""
+
+    num_classes = 17
+
+    def apply(self, variables, images, train=False):
+        cls = 1 + jnp.floor(jnp.abs(images[..., 0]) * 7 + jnp.abs(images[..., 3]) * 5)
+        cls = jnp.where(images[..., 5] > 0, cls.astype(jnp.int32) % (self.num_classes - 1), 0)
+        return {"logits": jax.nn.one_hot(cls + 1, self.num_classes) * 10.0}
+
+    def clone(self, **_):
+        return self
+
+
+def test_rows_by_ring_nuscenes_equal_numpy(nuscenes_scan_path):
+    cfg = nuscenes_config.get_config("variant=test")
+    cfg.data.width = 64
+    raw = nu.read_scan(nuscenes_scan_path)
+    pts, ring = raw[:, :4] / np.array([1, 1, 1, 255], np.float32), raw[:, 4].astype(np.int32)
+    pred = inference.Predictor(
+        _OracleModel(), {}, {}, cfg, num_sub=2, str_views=2, fit_check="off",
+        point_bucket=40960, tta_votes=1,
+    )  # fmt: skip
+    assert pred.rows == "ring"
+    for post in ("knn", "nla"):
+        dev = pred(pts, ring=ring, path="device", postprocess=post)
+        np.testing.assert_array_equal(dev, pred(pts, ring=ring, postprocess=post))
+    assert len(np.unique(dev)) > 5  # the oracle's classes do vary over the scan
