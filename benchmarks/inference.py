@@ -3,7 +3,7 @@ split into rasterize / forward / post-processing, for the base and tiny models; 
 against the peers' unfold-based method (reused from benchmarks/postprocess.py).
 
     python benchmarks/inference.py [--data DIR] [--repeats 1] [--scans 1]
-        [--variants tiny,base] [--width 2048]
+        [--variants tiny,base] [--width 2048] [--tta 1]
 
 `--data` defaults to `$RANGEFORMER_SHARED_DATA/semantickitti` (`../shared/data` without it).
 
@@ -16,6 +16,16 @@ of the V = 3 stacked sub-cloud images [3, 64, 2048, 6] (compiled once, before ti
 kNN of the occluded points inside each sub-cloud's image plus the per-point gather.
 Each stage's figure is the median over the timed calls (the Predictor's own per-stage
 timings), like `benchmarks/common.py`'s timing rule.
+
+Then the same scans on both paths in the same process (`Predictor(path=...)`): the numpy
+path's host ms (rasterize + post-processing) and forward ms, against the device path's
+host ms (pad, transfer, read back: everything outside the program) and program ms (the
+one jitted program, points to labels, on inputs already on the device), each with and
+without TTA (`--tta`, votes); and the sequence throughput, scans/s over `--stream` passes
+of the scans, with the numpy path one scan after the other and the device path through
+`Predictor.stream` (read and transfer of scan k+1 overlapped with scan k), against
+1 / program time. Targets: device host ms <= 2 at 64x2048; stream >= 0.95 x 1/program.
+The CPU default of `inference.path` is the faster total.
 """
 
 from __future__ import annotations
@@ -76,6 +86,70 @@ def latency(variant: str, scans, width: int, repeats: int) -> dict:
     return out
 
 
+def paths(variant: str, scans, width: int, repeats: int, votes: int, stream: int) -> list:
+    """[(path, host ms, program / forward ms, total ms, scans/s, scans/s x program s,
+    compile s, labels equal to the numpy path's)] of both paths on the same predictor and
+    scans."""
+    cfg = kitti.get_config(variant)
+    cfg.model.dtype = compute_dtype()
+    cfg.data.width = width
+    model = models.build(cfg.model)
+    variables = jax.jit(lambda r: model.init(r, jnp.zeros((3, 64, width, 6)), train=False))(
+        jax.random.PRNGKey(0)
+    )
+    pred = inference.Predictor(
+        model, variables["params"], variables.get("batch_stats", {}), cfg,
+        num_sub=3, postprocess="knn", tta_votes=votes, fit_check="off",
+    )  # fmt: skip
+    pts_list = [s[0] for s in scans]
+    rows, ref = [], {}
+    for path in ("numpy", "device"):
+        same = True
+        t = time.perf_counter()
+        first = pred(pts_list[0], path=path)
+        compile_s = time.perf_counter() - t
+        host, prog, total = [], [], []
+        for _ in range(repeats):
+            for pts in pts_list:
+                t = time.perf_counter()
+                labels = pred(pts, path=path)
+                total.append(time.perf_counter() - t)
+                same &= bool(np.array_equal(ref.setdefault(id(pts), labels), labels))
+                tm = pred.last_timing
+                if path == "numpy":
+                    host.append(tm["rasterize"] + tm["postprocess"])
+                    prog.append(tm["forward"])
+                else:
+                    host.append(tm["host"])
+                    prog.append(program_s(pred, pts))
+        same &= bool(np.array_equal(ref[id(pts_list[0])], first))
+        seq = pts_list * stream
+        t = time.perf_counter()
+        if path == "numpy":
+            for pts in seq:
+                pred(pts, path="numpy")
+        else:
+            for _ in pred.stream(seq):
+                pass
+        rate = len(seq) / (time.perf_counter() - t)
+        med = lambda v: 1e3 * float(np.median(v))  # noqa: E731
+        p_ms = med(prog)
+        rows.append((path, med(host), p_ms, med(total), rate, rate * p_ms / 1e3, compile_s, same))
+    return rows
+
+
+def program_s(pred, pts) -> float:
+    """Seconds of the device program alone on one scan whose inputs are on the device."""
+    opts = pred.options(path="device")
+    program = pred.device_program(opts)
+    n, padded, ring = pred.device_inputs(pts, None, opts)
+    args = jax.device_put((padded, np.int32(n), ring, *pred.device_transforms(opts)))
+    jax.block_until_ready(args)
+    t = time.perf_counter()
+    jax.block_until_ready(program(pred.params, pred.batch_stats, *args))
+    return time.perf_counter() - t
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--data", default=str(common.kitti_root()))
@@ -84,6 +158,8 @@ def main():
     ap.add_argument("--variants", default="tiny,base")
     ap.add_argument("--width", type=int, default=2048)
     ap.add_argument("--knn-repeats", type=int, default=5)
+    ap.add_argument("--tta", default="1", help="TTA votes of the path comparison, e.g. 1,11")
+    ap.add_argument("--stream", type=int, default=2, help="passes of the scans streamed")
     args = ap.parse_args()
     scans = bench_pp.load_scans(pathlib.Path(args.data))
     n_pts = np.mean([len(s[0]) for s in scans])
@@ -102,6 +178,28 @@ def main():
             f"{r[k]:.1f}" for k in ("rasterize", "forward", "postprocess", "total", "compile_s")
         ]
         print(f"| {v} | " + " | ".join(cells) + " |", flush=True)
+    print(
+        f"\nScan to labels, numpy path against the device program (one jitted program "
+        f"from points to labels), RangePost 3 + kNN, 64x{args.width}, "
+        f"{len(scans[: args.scans])} scans, stream over {args.stream} passes:\n"
+    )
+    print(
+        "| model | TTA votes | path | host ms | program / forward ms | total ms | "
+        "scans/s | scans/s x program s | compile s | labels = numpy's |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for v in args.variants.split(","):
+        for votes in (int(x) for x in args.tta.split(",")):
+            rows = paths(v, scans[: args.scans], args.width, args.repeats, votes, args.stream)
+            for path, host, prog, total, rate, ratio, comp, same in rows:
+                print(
+                    f"| {v} | {votes} | {path} | {host:.1f} | {prog:.1f} | {total:.1f} | "
+                    f"{rate:.3f} | {ratio:.2f} | {comp:.1f} | {'yes' if same else 'NO'} |",
+                    flush=True,
+                )
+            best = min(rows, key=lambda r: r[3])[0]
+            print(f"faster total ({v}, {votes} vote(s)): {best} path")
+    print()
     # kNN against the peers' unfold method: the existing benchmark's code, same process
     print()
     print(bench_pp.timing(scans, args.knn_repeats))

@@ -29,8 +29,8 @@ Panoptic grouping is not part of the program (`Predictor` raises for it on this 
 Equal to the numpy path: every float32 operation is the reference's, in its order; two
 things XLA would change are pinned. XLA contracts a product feeding a sum into one fused
 multiply-add (one rounding, not numpy's two), so every such product goes through
-`_exact`, which XLA cannot see through; and it turns a division by a scalar into a
-multiplication by its reciprocal, so scalar divisors are broadcast through `_exact` too.
+`_exact`, which XLA cannot see through; and it turns a division by a scalar or a
+broadcast into a multiplication by the reciprocal, so such divisions go through `_div`.
 What remains are XLA's own float32 asin and exp, within an ulp of libm's: a row of Eq. 1
 can differ only where (1 - (pitch + |fov_down|) / fov) * H lies within about 1e-5 of an
 integer, and a TTA vote's argmax only where two classes' vote-averaged probabilities
@@ -84,14 +84,15 @@ class Spec:
 
 def _exact(x):
     """x, bit for bit, as a value XLA cannot fuse into the next operation: the NaN test
-    keeps a product out of a fused multiply-add and a broadcast scalar out of the
-    division-to-reciprocal rewrite (module docstring)."""
+    keeps a product out of a fused multiply-add (module docstring)."""
     return jnp.where(jnp.isnan(x), jnp.float32(np.nan), x)
 
 
-def _div_scalar(a, c: float):
-    """a / float32(c) rounded as numpy divides (not a * (1 / c))."""
-    return a / _exact(jnp.broadcast_to(jnp.float32(c), a.shape))
+def _div(a, b):
+    """a / b rounded as numpy divides, b a scalar or broadcast to a's shape: XLA would
+    multiply by 1 / b. The divisor depends on `a` (NaN where a is, which a / b is there
+    anyway), so it is no broadcast that XLA's rewrite (or constant folding) can see."""
+    return a / jnp.where(jnp.isnan(a), jnp.float32(np.nan), jnp.broadcast_to(b, a.shape))
 
 
 # ----------------------------------------------------------------------------- projection
@@ -122,14 +123,14 @@ def project(points, n, ring, spec: Spec) -> dict:
     valid = jnp.isfinite(depth + intensity) & (depth > 0) & (idx < n)
     depth = jnp.where(valid, depth, 0.0)
     x, y, z = (jnp.where(valid, c, 0.0) for c in (x, y, z))
-    u = _div_scalar(jnp.arctan2(y, x), -np.pi) + jnp.float32(1)
+    u = _div(jnp.arctan2(y, x), jnp.float32(-np.pi)) + jnp.float32(1)
     u = jnp.minimum((u * jnp.float32(0.5 * w)).astype(jnp.int32), w - 1)
     if spec.rows_by_ring:
         v = (h - 1 - ring).astype(jnp.int32)
     else:
         fd, fov = projection._fov_rad(spec.fov_up, spec.fov_down)
         sin_pitch = jnp.clip(jnp.where(depth > 0, z / jnp.where(depth > 0, depth, 1.0), 0.0), -1, 1)
-        vf = _div_scalar(_exact(jnp.arcsin(sin_pitch)) + jnp.float32(fd), fov)
+        vf = _div(_exact(jnp.arcsin(sin_pitch)) + jnp.float32(fd), jnp.float32(fov))
         vf = (jnp.float32(1) - vf) * jnp.float32(h)
         v = jnp.clip(vf.astype(jnp.int32), 0, h - 1)
     zview = u // wz
@@ -264,7 +265,7 @@ def views_to_points(pred, rec, spec: Spec):
 def _softmax(logits):
     """`inference._softmax` (max subtracted, exp, divided by the sum)."""
     z = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
-    return z / _exact(jnp.broadcast_to(jnp.sum(z, axis=-1, keepdims=True), z.shape))
+    return _div(z, jnp.sum(z, axis=-1, keepdims=True))
 
 
 # ----------------------------------------------------------------------------- program
@@ -313,8 +314,7 @@ def scan_to_labels(forward, params, batch_stats, points, n, ring, mats, shifts, 
             total = total + prob
         s = jnp.sum(total, axis=1, keepdims=True)
         placed = s[:, 0] > 0
-        s = _exact(jnp.broadcast_to(jnp.where(placed[:, None], s, 1.0), total.shape))
-        proba = jnp.where(placed[:, None], total / s, total)
+        proba = jnp.where(placed[:, None], _div(total, jnp.where(placed[:, None], s, 1.0)), total)
         labels = jnp.argmax(proba, axis=1).astype(jnp.int32)
     # `Predictor._fallback_class`: the most frequent placed label, never the ignore class
     counts = jnp.zeros(c, jnp.int32).at[labels].add((placed & real).astype(jnp.int32))

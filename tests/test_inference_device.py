@@ -29,6 +29,15 @@ pytestmark = pytest.mark.xdist_group("trained_run")
 BUCKET = 131072  # every scan here in one point bucket: one compile per program
 
 
+@pytest.fixture(scope="module", autouse=True)
+def optimized():
+    """XLA's full optimisations, as a user's program compiles (conftest turns most off for
+    compile time): its algebraic rewrites are what could make the paths differ."""
+    jax.config.update("jax_disable_most_optimizations", False)
+    yield
+    jax.config.update("jax_disable_most_optimizations", True)
+
+
 @pytest.fixture(scope="module")
 def predictor(trained_run):
     _, workdir, _ = trained_run
