@@ -8,6 +8,8 @@ submissions), `evaluation.py` (--mode=eval), `commands.py` (what they share).
     labels = predictor(points, ring=ring)                   # rows by ring (data.rows)
     labels = predictor(points, postprocess="nla", tta_votes=11)
     semantic, instance = predictor.predict_panoptic(points)  # panoptic models
+    labels = predictor(points, path="device")               # one device program (below)
+    for labels in predictor.stream(scans): ...              # device path, overlapped I/O
 
 One scan runs as: (for each TTA vote: transform the points) -> split into `num_sub`
 RangePost sub-clouds (points i::num_sub) -> rasterize each into `str_views` STR azimuth
@@ -22,6 +24,11 @@ averaged over the votes. The options are the config's `inference` group
 (`backend="xla"`, compiled with XLA's CPU library fusions `cpu_fusion` on a CPU:
 models/options.py) or its float32 ONNX export run by onnxruntime (`backend="onnxruntime"`:
 export.onnx_model, the onnx extra), equal within 1e-4 (tests/test_onnx.py).
+
+With path="device" (`inference_device.py`) the whole of the above, from the padded points
+to the labels, is one jitted program compiled once per point bucket, equal to this
+module's numpy stages label for label (that module's docstring says how); it has no
+record, no panoptic grouping and no onnxruntime backend.
 
 Decisions where the paper is silent:
   * The ignore class 0 is never predicted (its logit is masked). Points no view holds
