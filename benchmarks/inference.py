@@ -102,28 +102,33 @@ def paths(variant: str, scans, width: int, repeats: int, votes: int, stream: int
         num_sub=3, postprocess="knn", tta_votes=votes, fit_check="off",
     )  # fmt: skip
     pts_list = [s[0] for s in scans]
-    rows, ref = [], {}
-    for path in ("numpy", "device"):
-        same = True
+    both = ("numpy", "device")
+    compile_s, first = {}, {}
+    for path in both:
         t = time.perf_counter()
-        first = pred(pts_list[0], path=path)
-        compile_s = time.perf_counter() - t
-        host, prog, total = [], [], []
-        for _ in range(repeats):
-            for pts in pts_list:
+        first[path] = pred(pts_list[0], path=path)
+        compile_s[path] = time.perf_counter() - t
+    same = bool(np.array_equal(first["numpy"], first["device"]))
+    host, prog, total = ({p: [] for p in both} for _ in range(3))
+    # the paths alternate scan by scan, so that both see the same load on the machine
+    for _ in range(repeats):
+        for pts in pts_list:
+            got = {}
+            for path in both:
                 t = time.perf_counter()
-                labels = pred(pts, path=path)
-                total.append(time.perf_counter() - t)
-                same &= bool(np.array_equal(ref.setdefault(id(pts), labels), labels))
+                got[path] = pred(pts, path=path)
+                total[path].append(time.perf_counter() - t)
                 tm = pred.last_timing
                 if path == "numpy":
-                    host.append(tm["rasterize"] + tm["postprocess"])
-                    prog.append(tm["forward"])
+                    host[path].append(tm["rasterize"] + tm["postprocess"])
+                    prog[path].append(tm["forward"])
                 else:
-                    host.append(tm["host"])
-                    prog.append(program_s(pred, pts))
-        same &= bool(np.array_equal(ref[id(pts_list[0])], first))
-        seq = pts_list * stream
+                    host[path].append(tm["host"])
+                    prog[path].append(program_s(pred, pts))
+            same &= bool(np.array_equal(got["numpy"], got["device"]))
+    rate = {}
+    seq = pts_list * stream
+    for path in both:
         t = time.perf_counter()
         if path == "numpy":
             for pts in seq:
@@ -131,11 +136,13 @@ def paths(variant: str, scans, width: int, repeats: int, votes: int, stream: int
         else:
             for _ in pred.stream(seq):
                 pass
-        rate = len(seq) / (time.perf_counter() - t)
-        med = lambda v: 1e3 * float(np.median(v))  # noqa: E731
-        p_ms = med(prog)
-        rows.append((path, med(host), p_ms, med(total), rate, rate * p_ms / 1e3, compile_s, same))
-    return rows
+        rate[path] = len(seq) / (time.perf_counter() - t)
+    med = lambda v: 1e3 * float(np.median(v))  # noqa: E731
+    return [
+        (p, med(host[p]), med(prog[p]), med(total[p]), rate[p], rate[p] * med(prog[p]) / 1e3,
+         compile_s[p], same)
+        for p in both
+    ]  # fmt: skip
 
 
 def program_s(pred, pts) -> float:

@@ -187,7 +187,9 @@ BENCHES = (
         ("--variants", "tiny,base"),
         ("--variants", "tiny", "--width", "512"),
         "Per scan at 64x2048 with RangePost (3 sub-clouds) + kNN, split into rasterize / "
-        "forward / post-processing, random weights.",
+        "forward / post-processing, random weights; then the numpy path against the device "
+        "path (one jitted program, points to labels) on the same scans: host ms, program "
+        "ms, total, sequence throughput (the device path through `Predictor.stream`).",
         "Paper: 37 ms per scan at 64x2048 (STR: 32 ms) on a GPU.",
     ),
     Bench(

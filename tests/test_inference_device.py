@@ -104,11 +104,18 @@ def _spec(data, by_ring: bool, **kw) -> device.Spec:
 
 
 @pytest.mark.parametrize(
-    "options",
-    [dict(postprocess="knn"), dict(postprocess="nla"), dict(postprocess="knn", knn_rule="peer")],
+    "options,network",
+    [(dict(postprocess="knn"), "trained"), (dict(postprocess="nla"), "oracle"),
+     (dict(postprocess="knn", knn_rule="peer"), "oracle")],
     ids=["knn", "nla", "knn-peer"],
-)
-def test_device_labels_equal_numpy(predictor, scans, options):
+)  # fmt: skip
+def test_device_labels_equal_numpy(predictor, scans, options, network):
+    """The trained network with kNN; NLA and the peers' kNN rule through the oracle (the
+    post-processing is what differs; a program with the network compiles for long)."""
+    if network == "oracle":
+        predictor = inference.Predictor(
+            _OracleModel(20), {}, {}, predictor.config, fit_check="off", point_bucket=BUCKET
+        )
     for pts in scans:
         np.testing.assert_array_equal(predictor(pts, path="device", **options),
                                       predictor(pts, **options))  # fmt: skip
@@ -156,7 +163,8 @@ class _OracleModel:
     """One-hot logits from a pixel's own channels (occupied pixels: a class from its
     normalised x and depth; empty: class 1), as a flax module's `apply` is called."""
 
-    num_classes = 17
+    def __init__(self, num_classes: int):
+        self.num_classes = num_classes
 
     def apply(self, variables, images, train=False):
         cls = 1 + jnp.floor(jnp.abs(images[..., 0]) * 7 + jnp.abs(images[..., 3]) * 5)
@@ -173,7 +181,7 @@ def test_rows_by_ring_nuscenes_equal_numpy(nuscenes_scan_path):
     raw = nu.read_scan(nuscenes_scan_path)
     pts, ring = raw[:, :4] / np.array([1, 1, 1, 255], np.float32), raw[:, 4].astype(np.int32)
     pred = inference.Predictor(
-        _OracleModel(), {}, {}, cfg, num_sub=2, str_views=2, fit_check="off",
+        _OracleModel(17), {}, {}, cfg, num_sub=2, str_views=2, fit_check="off",
         point_bucket=40960, tta_votes=1,
     )  # fmt: skip
     assert pred.rows == "ring"
