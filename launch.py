@@ -118,19 +118,25 @@ def main(argv):
     # Our progress at INFO; the libraries' (orbax, grain) chatter only from WARNING up.
     absl_logging.set_verbosity(absl_logging.WARNING)
     logging.getLogger("rangeformer_jax").setLevel(logging.INFO)
+    try:
+        return run(FLAGS)
+    except expected_errors() as e:
+        if _verbose():
+            raise
+        _fail(str(e))
+
+
+def expected_errors() -> tuple[type[Exception], ...]:
+    """The exceptions that are one line and exit status 2 (the rest: a traceback)."""
     from rangeformer_jax.config import ConfigError
     from rangeformer_jax.data.semantic_kitti import DataError
+    from rangeformer_jax.data.storage import StorageError
     from rangeformer_jax.export import ExportError
     from rangeformer_jax.inference import SensorFitError
     from rangeformer_jax.pretrained import WeightsError
 
-    expected = (ConfigError, DataError, WeightsError, SensorFitError, ExportError)
-    try:
-        return run(FLAGS)
-    except (*expected, FileNotFoundError) as e:
-        if _verbose():
-            raise
-        _fail(str(e))
+    return (ConfigError, DataError, WeightsError, SensorFitError, ExportError, StorageError,
+            FileNotFoundError)  # fmt: skip
 
 
 def run(f) -> int:

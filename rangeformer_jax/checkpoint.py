@@ -7,6 +7,12 @@ Training saves and resumes the whole state with `Checkpoints`; inference reads o
 model's variables with `restore_variables`, which builds no optimizer:
 
     variables, config, step = checkpoint.restore_variables("/tmp/demo", "best")
+
+A workdir may be a gs:// or s3:// URL (`data/storage.py`). Orbax then writes each step
+into a local staging folder, and the finished step is uploaded to WORKDIR/checkpoints/
+<step>/ with a WORKDIR/checkpoints/<step>.complete marker written last: a step without
+its marker (an upload cut short) is never restored, and is replaced when that step is
+saved again. Opening such a workdir downloads its complete steps into the staging folder.
 """
 
 from __future__ import annotations
@@ -16,6 +22,8 @@ import json
 import logging
 import os
 import pathlib
+import shutil
+import tempfile
 from typing import Any
 
 import jax
@@ -23,11 +31,14 @@ import ml_collections
 import orbax.checkpoint as ocp
 
 from rangeformer_jax import distributed
+from rangeformer_jax.data import storage
 
 log = logging.getLogger("rangeformer_jax")
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
+# Uploaded last, beside a step's folder in a bucket: the step is complete.
+COMPLETE_SUFFIX = ".complete"
 
 
 def _val_miou(metrics: dict) -> float:
@@ -68,13 +79,36 @@ class Checkpoints:
             enable_async_checkpointing=async_save,
             create=True,
         )
-        self.directory = pathlib.Path(directory).absolute()
+        # `directory` as the user named it (messages); `local`: the folder orbax writes.
+        self.directory = storage.path(directory).absolute()
+        self.remote = self.directory if storage.is_url(self.directory) else None
+        self.local = self.directory
+        self._saved = False  # only a writer changes a bucket's steps
+        if self.remote is not None:
+            self.local = _staging(self.remote)
         logging.getLogger("absl").addFilter(_NO_METRICS_FILTER)  # idempotent (same object)
         self.manager = ocp.CheckpointManager(
-            self.directory, options=options, item_names=("state", "data")
+            self.local, options=options, item_names=("state", "data")
         )
 
+    def _sync(self):
+        """A bucket's steps made equal to orbax's finished local ones (`remote` only)."""
+        if self.remote is None or not self._saved:
+            return
+        self.manager.wait_until_finished()
+        local = set(self.manager.all_steps())
+        remote = complete_steps(self.remote)
+        for s in sorted(remote - local):  # deleted by the preservation policy
+            (self.remote / f"{s}{COMPLETE_SUFFIX}").unlink(missing_ok=True)
+            (self.remote / str(s)).rmtree()
+        for s in sorted(local - remote):
+            (self.remote / str(s)).rmtree()  # what an upload cut short left
+            storage.upload_tree(self.local / str(s), self.remote / str(s))
+            (self.remote / f"{s}{COMPLETE_SUFFIX}").write_text("ok\n")
+
     def save(self, step: int, state: Any, data_state: Any, val_miou: float | None = None):
+        self._sync()  # the previous step to the bucket, before this one starts
+        self._saved = True
         data_json = {"iterator": _jsonable(data_state)}
         self.manager.save(
             step,
@@ -112,9 +146,36 @@ class Checkpoints:
 
     def wait(self):
         self.manager.wait_until_finished()
+        self._sync()
 
     def close(self):
+        self._sync()
         self.manager.close()
+        if self.remote is not None:
+            shutil.rmtree(self.local, ignore_errors=True)
+
+
+def complete_steps(remote: storage.URLPath) -> set[int]:
+    """The steps of a bucket's checkpoint folder that have their completion marker."""
+    if not remote.is_dir():
+        return set()
+    names = [p.name for p in remote.iterdir()]
+    stems = [n[: -len(COMPLETE_SUFFIX)] for n in names if n.endswith(COMPLETE_SUFFIX)]
+    return {int(s) for s in stems if s.isdigit()}
+
+
+def _staging(remote: storage.URLPath) -> pathlib.Path:
+    """A new local folder holding the bucket's complete steps, for orbax."""
+    if jax.process_count() > 1:
+        raise storage.StorageError(
+            f"{remote}: checkpoints in a bucket are written by one process here; with "
+            f"{jax.process_count()} processes use a shared file system for --workdir"
+        )
+    storage.check_bucket(remote)
+    local = pathlib.Path(tempfile.mkdtemp(prefix="rangeformer-ckpt-"))
+    for s in sorted(complete_steps(remote)):
+        storage.download_tree(remote / str(s), local / str(s))
+    return local
 
 
 def _warn_unrestorable(step, directory, err: Exception) -> None:
@@ -142,7 +203,7 @@ def _from_jsonable(state):
 def write_workdir(workdir: str | os.PathLike, state: Any, config) -> None:
     """A workdir made without training (`--mode=import`): `state` saved as step 0 and
     `config` as WORKDIR/config.json, so that eval, predict and export read it."""
-    workdir = pathlib.Path(workdir)
+    workdir = storage.path(workdir)
     ckpt = Checkpoints(workdir / CHECKPOINT_DIR, 1, async_save=False)
     try:
         ckpt.save(0, state, None)
@@ -150,13 +211,14 @@ def write_workdir(workdir: str | os.PathLike, state: Any, config) -> None:
     finally:
         ckpt.close()
     if distributed.is_primary():
-        (workdir / CONFIG_FILE).write_text(config.to_json_best_effort(indent=2))
+        storage.write_text(workdir / CONFIG_FILE, config.to_json_best_effort(indent=2))
 
 
 def load_config(workdir: str | os.PathLike) -> ml_collections.ConfigDict:
     """The config a workdir was trained with (WORKDIR/config.json)."""
-    path = pathlib.Path(workdir) / CONFIG_FILE
+    path = storage.join(workdir, CONFIG_FILE)
     if not path.is_file():
+        storage.check_bucket(path)  # a missing bucket says so
         raise FileNotFoundError(f"{path}: no {CONFIG_FILE}; is {workdir} a training workdir?")
     config = json.loads(path.read_text())
     # Workdirs written before data.rows existed were trained with rows by elevation.
@@ -187,7 +249,7 @@ def restore_variables(workdir: str | os.PathLike, step: int | str = "best", conf
     """
     from rangeformer_jax import models
 
-    workdir = pathlib.Path(workdir)
+    workdir = storage.path(workdir)
     config = load_config(workdir) if config is None else config
     model = models.build(config.model)
     shape = models.input_shape(config.data)
@@ -199,20 +261,19 @@ def restore_variables(workdir: str | os.PathLike, step: int | str = "best", conf
     restore_args = jax.tree.map(lambda _: ocp.ArrayRestoreArgs(sharding=device), abstract)
     ckpt = Checkpoints(workdir / CHECKPOINT_DIR, int(config.ckpt.keep), async_save=False)
     try:
-        steps = _steps_to_try(ckpt, workdir, step)
+        for s in _steps_to_try(ckpt, workdir, step):
+            path = ckpt.local / str(s) / "state"  # a bucket's: its staging copy
+            try:
+                variables = ocp.PyTreeCheckpointer().restore(
+                    path,
+                    args=ocp.args.PyTreeRestore(
+                        abstract, restore_args=restore_args, partial_restore=True
+                    ),
+                )
+            except Exception as e:  # noqa: BLE001 - any failure means "not restorable"
+                _warn_unrestorable(s, workdir / CHECKPOINT_DIR, e)
+                continue
+            return dict(variables), config, s
     finally:
         ckpt.close()
-    for s in steps:
-        path = workdir / CHECKPOINT_DIR / str(s) / "state"
-        try:
-            variables = ocp.PyTreeCheckpointer().restore(
-                path,
-                args=ocp.args.PyTreeRestore(
-                    abstract, restore_args=restore_args, partial_restore=True
-                ),
-            )
-        except Exception as e:  # noqa: BLE001 - any failure means "not restorable"
-            _warn_unrestorable(s, workdir / CHECKPOINT_DIR, e)
-            continue
-        return dict(variables), config, s
     raise FileNotFoundError(f"no restorable checkpoint in {workdir / CHECKPOINT_DIR}")

@@ -26,7 +26,7 @@ import numpy as np
 from rangeformer_jax import checkpoint, distributed
 from rangeformer_jax import config as config_lib
 from rangeformer_jax import progress as progress_lib
-from rangeformer_jax.data import datasets, projection, sensors
+from rangeformer_jax.data import datasets, projection, sensors, storage
 
 log = logging.getLogger("rangeformer_jax")
 
@@ -75,9 +75,9 @@ def _resolve_root(d: dict, trained_data) -> None:
         d["root"] = trained_data.root
     elif (
         d.get("root") != trained_data.get("root")
-        and not pathlib.Path(d.get("root") or "").exists()
+        and not storage.path(d.get("root") or "").exists()
         and trained_data.get("root")
-        and pathlib.Path(trained_data.root).exists()
+        and storage.path(trained_data.root).exists()
     ):
         # `--mode=eval --config=configs/kitti.py` without --config.data.root gets the
         # config file's placeholder root: evaluate on the data the run trained on.

@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from rangeformer_jax import commands, distributed, inference, metrics
-from rangeformer_jax.data import datasets, pipeline
+from rangeformer_jax.data import datasets, pipeline, storage
 from rangeformer_jax.data.labels import IGNORE_ID
 
 log = logging.getLogger("rangeformer_jax")
@@ -232,10 +232,11 @@ def _result(scores: _Scores, predictor, label_set, name, n_scans, n_unlabelled, 
 
 
 def write(result: dict, out_dir: pathlib.Path, stem: str) -> None:
-    """OUT/<stem>.json (the result) and OUT/<stem>.txt (its table)."""
+    """OUT/<stem>.json (the result) and OUT/<stem>.txt (its table); OUT local or a URL."""
+    out_dir = storage.path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    (out_dir / f"{stem}.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out_dir / f"{stem}.txt").write_text(result["table"] + "\n")
+    storage.write_text(out_dir / f"{stem}.json", json.dumps(result, indent=2) + "\n")
+    storage.write_text(out_dir / f"{stem}.txt", result["table"] + "\n")
 
 
 def evaluate_workdir(
@@ -249,7 +250,7 @@ def evaluate_workdir(
     command line) and the table and writes WORKDIR/eval/<split>_<postprocess>.{json,
     txt} (pictures under WORKDIR/eval/viz/ with `visualize`). Returns the result."""
     distributed.initialize_if_asked(config)
-    workdir = pathlib.Path(workdir)
+    workdir = storage.path(workdir)
     cfg = commands.resolve_config(config, workdir)
     predictor = inference.Predictor.from_workdir(workdir, step, config=cfg, **options)
     split = "val" if split is None else split

@@ -30,7 +30,7 @@ from rangeformer_jax.commands import (
     resolve_config,
     save_pictures,
 )
-from rangeformer_jax.data import datasets, pipeline, semantic_kitti, sensors
+from rangeformer_jax.data import datasets, pipeline, semantic_kitti, sensors, storage
 from rangeformer_jax.data.point_files import expand_inputs, read_point_file, read_ring, scan_format
 from rangeformer_jax.inference import Predictor
 
@@ -40,7 +40,7 @@ log = logging.getLogger("rangeformer_jax")
 def _predict_scan(predictor: Predictor, ds, rec):
     """(points, ring, semantic, instance, fit) of one scan to predict; an empty sweep gets
     an empty prediction (the benchmark servers check that every scan has a file)."""
-    if pathlib.Path(rec.scan_path).stat().st_size == 0:
+    if storage.size(rec.scan_path) == 0:
         log.warning("%s: empty scan; writing an empty prediction", rec.scan_path)
         inst = np.zeros(0, np.int32) if predictor.panoptic else None
         return np.zeros((0, 4), np.float32), None, np.zeros(0, np.int32), inst, None
@@ -70,7 +70,7 @@ def predict_workdir(
     and listed in the returned failures (also OUT/failures.txt); the others are still
     written. Returns the list of failures (empty = success).
     """
-    out = pathlib.Path(output_dir)
+    out = storage.path(output_dir)
     cfg, ev, predictor = _predict_setup(config, workdir, step, options)
     ds = predictor.dataset
     split = "val" if split is None else split
@@ -108,7 +108,7 @@ def predict_workdir(
 def _predict_setup(config, workdir, step, options: dict):
     """(config, eval group, Predictor) of predict mode: TTA votes eval.predict_tta_votes."""
     distributed.initialize_if_asked(config)
-    cfg = resolve_config(config, pathlib.Path(workdir))
+    cfg = resolve_config(config, storage.path(workdir))
     ev = config_lib.eval_config()
     ev.update(dict(cfg.get("eval", {}) or {}))
     if options.get("tta_votes") is None and cfg.inference.get("tta_votes") is None:
@@ -134,9 +134,9 @@ def _finish(out: pathlib.Path, settings: dict, failures: list, total: int, what:
     if not distributed.is_primary():
         return failures
     out.mkdir(parents=True, exist_ok=True)
-    (out / "settings.json").write_text(json.dumps(settings, indent=2) + "\n")
+    storage.write_text(out / "settings.json", json.dumps(settings, indent=2) + "\n")
     if failures:
-        (out / "failures.txt").write_text("\n".join(failures) + "\n")
+        storage.write_text(out / "failures.txt", "\n".join(failures) + "\n")
         print(f"{len(failures)} of {total} {what} failed (see {out / 'failures.txt'})",
               file=sys.stderr)  # fmt: skip
     log.info("wrote predictions of %d %s to %s", total - len(failures), what, out)
@@ -161,7 +161,7 @@ def predict_files(
     pictures under OUT/viz/ with `visualize`, and OUT/settings.json. Unreadable files are
     reported, skipped and listed (the returned failures, OUT/failures.txt). TTA votes and
     settings as `predict_workdir`'s."""
-    out = pathlib.Path(output_dir)
+    out = storage.path(output_dir)
     files = expand_inputs(inputs)
     cfg, ev, predictor = _predict_setup(config, workdir, step, options)
     settings = {"input": str(inputs), "step": int(predictor.step), **predictor.settings()}

@@ -31,6 +31,7 @@ import numpy as np
 
 from rangeformer_jax import checkpoint
 from rangeformer_jax import config as config_lib
+from rangeformer_jax.data import storage
 from rangeformer_jax.models import convert
 
 REPORT_FILE = "init_from.txt"
@@ -123,8 +124,8 @@ def read_state_dict(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     return tensors_of(read_torch_file(path), path)
 
 
-def is_workdir(path: str | pathlib.Path) -> bool:
-    p = pathlib.Path(path)
+def is_workdir(path) -> bool:
+    p = storage.path(path)
     return (p / checkpoint.CONFIG_FILE).is_file() and (p / checkpoint.CHECKPOINT_DIR).is_dir()
 
 
@@ -138,10 +139,16 @@ def load_variables(
     tensors when the caller has read them already. Raises WeightsError when the source fits
     another network (nothing maps, or tensors of the wrong shape; with `strict`, also keys
     the network does not have)."""
-    path = pathlib.Path(path)
+    path = storage.path(path)
     name = str(model_config.name)
     if is_workdir(path):
         return _from_workdir(path, model_config, variables)
+    if state_dict is None and storage.is_url(path):
+        with storage.local_copy(path) as local:  # torch / safetensors read files
+            try:
+                state_dict = read_state_dict(local)
+            except WeightsError as e:
+                raise WeightsError(str(e).replace(str(local), str(path))) from None
     if state_dict is None:
         state_dict = read_state_dict(path)
     try:

@@ -25,6 +25,8 @@ import logging
 import math
 import os
 import pathlib
+import shutil
+import tempfile
 import time
 from collections.abc import Mapping
 from typing import Any
@@ -47,7 +49,7 @@ from rangeformer_jax import (
     pretrained,
 )
 from rangeformer_jax import config as config_lib
-from rangeformer_jax.data import datasets, pipeline, sensors
+from rangeformer_jax.data import datasets, pipeline, sensors, storage
 
 log = logging.getLogger("rangeformer_jax")
 
@@ -367,13 +369,27 @@ def shard_batch(batch: Mapping[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Ar
 class MetricsLog:
     """JSON lines in workdir/metrics.jsonl and, optionally, TensorBoard event files."""
 
-    def __init__(self, workdir: pathlib.Path, tensorboard: bool):
+    # A bucket has no appends: its metrics.jsonl is rewritten whole, at most this often
+    # (and after every validation line and at the end); its TensorBoard events are written
+    # to a local folder and uploaded at the same times.
+    UPLOAD_EVERY_S = 30.0
+
+    def __init__(self, workdir, tensorboard: bool):
+        workdir = storage.path(workdir)
         self.path = workdir / "metrics.jsonl"
         self.writer = None
+        self.remote = storage.is_url(workdir) and distributed.is_primary()
+        self._text, self._uploaded, self._tb = "", 0.0, None
+        if self.remote and self.path.is_file():  # a resumed run's lines first
+            self._text = self.path.read_text()
         if tensorboard and distributed.is_primary():
             from tensorboardX import SummaryWriter
 
-            self.writer = SummaryWriter(str(workdir / "tensorboard"))
+            events = workdir / "tensorboard"
+            if self.remote:
+                self._tb = (pathlib.Path(tempfile.mkdtemp(prefix="rangeformer-tb-")), events)
+                events = self._tb[0]
+            self.writer = SummaryWriter(str(events))
 
     def write(self, step: int, split: str, values: Mapping[str, Any]):
         if not distributed.is_primary():
@@ -386,16 +402,33 @@ class MetricsLog:
         line = {"step": int(step), "split": split, **scalars}
         if "settings" in values:  # which options produced a validation's numbers
             line["settings"] = values["settings"]
-        with open(self.path, "a") as f:
-            f.write(json.dumps(line) + "\n")
+        if self.remote:
+            self._text += json.dumps(line) + "\n"
+        else:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(line) + "\n")
         if self.writer is not None:
             for k, v in scalars.items():
                 self.writer.add_scalar(f"{split}/{k}", v, step)
             self.writer.flush()
+        if self.remote and (
+            split != "train" or time.monotonic() > self._uploaded + self.UPLOAD_EVERY_S
+        ):
+            self._upload()
+
+    def _upload(self):
+        self.path.write_text(self._text)
+        if self._tb is not None:
+            storage.upload_tree(*self._tb)
+        self._uploaded = time.monotonic()
 
     def close(self):
         if self.writer is not None:
             self.writer.close()
+        if self.remote:
+            self._upload()
+            if self._tb is not None:
+                shutil.rmtree(self._tb[0], ignore_errors=True)
 
 
 # ----------------------------------------------------------------------------- loop
@@ -525,7 +558,7 @@ class Run:
 def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
     """Checks, data, model, optimizer, the sharded initial state and the jitted step of a
     run in `workdir` (resumed from its latest checkpoint when there is one)."""
-    workdir = pathlib.Path(workdir)
+    workdir = storage.path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     config, mesh = prepare(config, workdir)
     loader = pipeline.make_train_loader(
@@ -558,7 +591,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | os.Path
         run.close()
     if last_eval and distributed.is_primary():
         print(last_eval["table"])
-        evaluation.write(last_eval, pathlib.Path(workdir), "final_metrics")
+        evaluation.write(last_eval, storage.path(workdir), "final_metrics")
     return last_eval
 
 

@@ -7,6 +7,7 @@ precomputed RGB arrays, so they stay fast at 64×2048 and 120k points.
 
 from __future__ import annotations
 
+import io
 import os
 import pathlib
 
@@ -19,6 +20,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from rangeformer_jax.data import labels as labels_lib  # noqa: E402
+from rangeformer_jax.data import storage  # noqa: E402
 
 
 def colorize(labels: np.ndarray, label_set: labels_lib.LabelSet) -> np.ndarray:
@@ -185,11 +187,17 @@ def bev_figure(
 
 
 def save_png(fig: Figure, path: str | os.PathLike) -> pathlib.Path:
-    """Write `fig` as a PNG (parent folders created) and release it; returns the path."""
-    path = pathlib.Path(path)
+    """Write `fig` as a PNG (parent folders created; or a gs:// / s3:// URL) and release
+    it; returns the path."""
+    path = storage.path(path)
     if path.suffix.lower() != ".png":
         raise ValueError(f"save_png: {path} does not end in .png")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png")
+    if storage.is_url(path):
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png")
+        path.write_bytes(buf.getvalue())
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, format="png")
     fig.clf()
     return path

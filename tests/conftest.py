@@ -300,3 +300,42 @@ def pytest_collection_modifyitems(config, items):
         item.get_closest_marker("slow") or item.get_closest_marker("xdist_group")
     )
     items.sort(key=lambda item: not heavy(item))  # stable: file order otherwise
+
+
+# ----------------------------------------------------------------------------- object storage
+
+
+@pytest.fixture(scope="session")
+def object_stores():
+    """A local GCS server (gcp-storage-emulator) and a local S3 server (moto), one each per
+    session on 127.0.0.1 (tests/object_stores.py), each with a bucket "rangeformer":
+    {"gs": Server, "s3": Server}. The storage layer's environment variables point at them
+    for the session. Skips when the bucket extra is not installed."""
+    import object_stores as stores
+
+    for module in ("gcp_storage_emulator", "moto", "s3fs", "gcsfs"):
+        pytest.importorskip(module, reason="the bucket extra is not installed")
+    servers = {s.scheme: s for s in (stores.start("gcs"), stores.start("s3"))}  # in parallel
+    saved = {}
+    try:
+        for server in servers.values():
+            server.wait_ready(timeout_s=120)
+            for key, value in server.environ().items():
+                saved.setdefault(key, os.environ.get(key))
+                os.environ[key] = value
+        from rangeformer_jax.data import storage
+
+        for scheme in servers:
+            storage.filesystem(scheme).mkdir("rangeformer")
+        yield servers
+    finally:
+        for server in servers.values():
+            server.stop()
+        for key, value in saved.items():
+            os.environ.pop(key) if value is None else os.environ.__setitem__(key, value)
+
+
+@pytest.fixture(scope="session", params=["gs", "s3"])
+def bucket(request, object_stores) -> str:
+    """The URL of the session's bucket on each local server: gs://rangeformer, s3://..."""
+    return f"{request.param}://rangeformer"

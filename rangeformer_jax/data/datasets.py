@@ -24,7 +24,7 @@ import numpy as np
 
 from rangeformer_jax.data import labels as labels_lib
 from rangeformer_jax.data import nuscenes as nu
-from rangeformer_jax.data import projection
+from rangeformer_jax.data import projection, storage
 from rangeformer_jax.data import semantic_kitti as sk
 from rangeformer_jax.data.semantic_kitti import DataError
 
@@ -159,7 +159,7 @@ def _nuscenes_finish(out_dir, split_name, panoptic):
     nu.write_submission_json(out_dir, split_name)
     if panoptic:
         nu.write_submission_json(
-            pathlib.Path(out_dir) / nu.PANOPTIC_SUBMISSION, split_name, "segmentation"
+            storage.join(out_dir, nu.PANOPTIC_SUBMISSION), split_name, "segmentation"
         )
 
 
@@ -281,7 +281,7 @@ def prepare_root(data, workdir: pathlib.Path, process_index: int = 0, timeout_s:
     data = ml_collections.ConfigDict(data.to_dict(), type_safe=False)
     ds = get(data.dataset)
     if ds.generated and not data.root:
-        root = pathlib.Path(workdir) / "synthetic"
+        root = storage.join(workdir, "synthetic")
         marker = root / "COMPLETE"
         if process_index == 0 and not marker.exists():
             _generate(data, root)
@@ -292,8 +292,9 @@ def prepare_root(data, workdir: pathlib.Path, process_index: int = 0, timeout_s:
                 raise DataError(f"{marker}: process 0 did not finish the synthetic dataset")
             time.sleep(1.0)
         data.root = str(root)
-    root = pathlib.Path(data.root)
+    root = storage.path(data.root)
     if not root.exists():
+        storage.check_bucket(root)  # a missing bucket says so
         raise DataError(
             f"dataset root {root.absolute()} does not exist (config.data.root={data.root!r}). "
             "Point it at your dataset with --config.data.root=/path/to/dataset, or run the "

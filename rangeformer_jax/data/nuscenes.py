@@ -12,6 +12,7 @@ scene lists live in nuscenes-devkit (`pip install ".[nuscenes]"` and
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import pathlib
@@ -19,6 +20,7 @@ import pathlib
 import numpy as np
 
 from rangeformer_jax.data import labels as labels_lib
+from rangeformer_jax.data import storage
 from rangeformer_jax.data.semantic_kitti import DataError, read_points
 
 
@@ -40,8 +42,7 @@ def _table(root: pathlib.Path, version: str, name: str, required: bool = True) -
             raise DataError(f"nuScenes table missing: {path}")
         return []
     try:
-        with open(path) as f:
-            return json.load(f)
+        return json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise DataError(f"{path}: not valid JSON ({e})") from None
 
@@ -70,7 +71,7 @@ def scan_index(
 ) -> list[NuScenesRecord]:
     """LIDAR_TOP key frames of `split` ("all", an official split name, or a list of scene
     names), sorted by scene and timestamp."""
-    root = pathlib.Path(root)
+    root = storage.path(root)
     if not (root / version).is_dir():
         raise DataError(
             f"nuScenes root not found: {root / version} does not exist. Point "
@@ -132,10 +133,11 @@ def read_scan(path: str | os.PathLike) -> np.ndarray:
 
 def read_lidarseg(path: str | os.PathLike, num_points: int | None = None) -> np.ndarray:
     """(N,) int32 raw lidarseg class per point."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: lidarseg file not found")
-    raw = np.fromfile(path, dtype=np.uint8).astype(np.int32)
+    path = storage.path(path)
+    try:
+        raw = storage.fromfile(path, np.uint8).astype(np.int32)
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise DataError(f"{path}: lidarseg file not found") from None
     if num_points is not None and raw.shape[0] != num_points:
         raise DataError(f"{path}: {raw.shape[0]} labels for a scan of {num_points} points")
     return raw
@@ -143,11 +145,11 @@ def read_lidarseg(path: str | os.PathLike, num_points: int | None = None) -> np.
 
 def read_panoptic(path: str | os.PathLike, num_points: int | None = None):
     """(semantic_raw (N,) int32, instance (N,) int32) from a `_panoptic.npz` file."""
-    path = pathlib.Path(path)
+    path = storage.path(path)
     if not path.is_file():
         raise DataError(f"{path}: panoptic file not found")
     try:
-        data = np.load(path)["data"].astype(np.int64)
+        data = np.load(io.BytesIO(path.read_bytes()))["data"].astype(np.int64)
     except (KeyError, ValueError, OSError) as e:
         raise DataError(f"{path}: not a nuScenes panoptic .npz with a 'data' array ({e})") from None
     if num_points is not None and data.shape[0] != num_points:
@@ -188,11 +190,11 @@ def load_record(
 PANOPTIC_SUBMISSION = "panoptic_submission"
 
 
-def _write_atomic(path: pathlib.Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
+def _write_atomic(path, write) -> None:
+    """`write(file)` into an in-memory file, stored whole at `path` (`storage.write_bytes`)."""
+    buf = io.BytesIO()
+    write(buf)
+    storage.write_bytes(path, buf.getvalue())
 
 
 def write_prediction(out_dir, split_name: str, token: str, semantic, instance=None) -> pathlib.Path:
@@ -202,7 +204,7 @@ def write_prediction(out_dir, split_name: str, token: str, semantic, instance=No
     own submission folder OUT/panoptic_submission/panoptic/<split>/<token>_panoptic.npz
     (`data` uint16 class * 1000 + instance; the two challenges take separate zips, each
     with its own <split>/submission.json)."""
-    out_dir = pathlib.Path(out_dir)
+    out_dir = storage.path(out_dir)
     sem = np.asarray(semantic)
     k = labels_lib.NUSCENES.num_classes
     if sem.size and (sem.min() < 1 or sem.max() >= k):
@@ -217,18 +219,13 @@ def write_prediction(out_dir, split_name: str, token: str, semantic, instance=No
             "(class * 1000 + instance)"
         )
     path = out_dir / "lidarseg" / split_name / f"{token}_lidarseg.bin"
-    _write_atomic(path, lambda p: sem.astype(np.uint8).tofile(p))
+    _write_atomic(path, lambda f: f.write(sem.astype(np.uint8).tobytes()))
     if instance is not None:
         data = (sem.astype(np.uint16) * 1000 + np.asarray(instance).astype(np.uint16)).astype(
             np.uint16
         )
         pan = out_dir / PANOPTIC_SUBMISSION / "panoptic" / split_name / f"{token}_panoptic.npz"
-
-        def save(p):
-            with open(p, "wb") as f:
-                np.savez_compressed(f, data=data)
-
-        _write_atomic(pan, save)
+        _write_atomic(pan, lambda f: np.savez_compressed(f, data=data))
     return path
 
 
@@ -239,6 +236,6 @@ def write_submission_json(out_dir, split_name: str, task: str | None = None) -> 
             "use_external": False}  # fmt: skip
     if task is not None:
         meta = {"task": task, **meta}
-    path = pathlib.Path(out_dir) / split_name / "submission.json"
-    _write_atomic(path, lambda p: p.write_text(json.dumps({"meta": meta}, indent=2)))
+    path = storage.join(out_dir, split_name, "submission.json")
+    _write_atomic(path, lambda f: f.write(json.dumps({"meta": meta}, indent=2).encode()))
     return path

@@ -4,11 +4,12 @@
 
 from __future__ import annotations
 
+import io
 import pathlib
 
 import numpy as np
 
-from rangeformer_jax.data import semantic_kitti
+from rangeformer_jax.data import semantic_kitti, storage
 from rangeformer_jax.data.semantic_kitti import DataError
 
 # Point-file formats `predict_files` reads: suffix -> (float32 fields per point, the
@@ -23,15 +24,15 @@ def scan_format(path: pathlib.Path) -> str | None:
 
 def expand_inputs(pattern: str) -> list[pathlib.Path]:
     """The point files a path, a folder (its files, recursively) or a glob names, sorted;
-    only files of a known format (`SCAN_FORMATS`)."""
-    import glob
-
-    path = pathlib.Path(pattern)
+    only files of a known format (`SCAN_FORMATS`). Local or a gs:// / s3:// URL."""
+    path = storage.path(pattern)
     if path.is_dir():
-        found = [p for p in path.rglob("*") if p.is_file()]
+        found = [p for p in path.rglob("*") if storage.is_url(p) or p.is_file()]
+    elif storage.is_url(path):  # a glob's listing holds objects only
+        found = storage.glob(pattern)
     else:
-        found = [pathlib.Path(p) for p in glob.glob(pattern, recursive=True)]
-    files = sorted(p for p in found if p.is_file() and scan_format(p) is not None)
+        found = [p for p in storage.glob(pattern) if p.is_file()]
+    files = sorted(p for p in found if scan_format(p) is not None)
     if not files:
         raise FileNotFoundError(
             f"--input={pattern!r}: no point files ({', '.join(SCAN_FORMATS)}) found"
@@ -53,7 +54,8 @@ def read_point_file(path: pathlib.Path, intensity_scale: float | None = None) ->
         points = raw[:, :4].copy()
     else:
         try:
-            points = np.load(path, allow_pickle=False)
+            source = io.BytesIO(path.read_bytes()) if storage.is_url(path) else path
+            points = np.load(source, allow_pickle=False)
         except (ValueError, OSError) as e:
             raise DataError(f"{path}: not a readable .npy array ({e})") from None
         if points.ndim != 2 or points.shape[1] < 4 or not np.issubdtype(points.dtype, np.floating):

@@ -15,6 +15,7 @@ import pathlib
 import numpy as np
 
 from rangeformer_jax.data import labels as labels_lib
+from rangeformer_jax.data import storage
 
 TRAIN_SEQUENCES = ("00", "01", "02", "03", "04", "05", "06", "07", "09", "10")
 VALID_SEQUENCES = ("08",)
@@ -75,7 +76,7 @@ def scan_index(
       frames: optional [start, stop) range of frame numbers to keep (small real subsets).
       require_labels: raise if a scan has no label file (training); otherwise it gets None.
     """
-    root = pathlib.Path(root)
+    root = storage.path(root)
     sequences = sequence_list(sequences)
     if not (root / "sequences").is_dir():
         raise DataError(
@@ -88,6 +89,7 @@ def scan_index(
         velo = root / "sequences" / seq / "velodyne"
         if not velo.is_dir():
             raise DataError(f"sequence folder missing: {velo}")
+        label_names = _names(root / "sequences" / seq / label_dir) if label_dir else set()
         for scan in sorted(velo.glob("*.bin")):
             frame = scan.stem
             if frames is not None:
@@ -100,7 +102,7 @@ def scan_index(
             label = None
             if label_dir is not None:
                 candidate = root / "sequences" / seq / label_dir / f"{frame}.label"
-                if candidate.exists():
+                if candidate.name in label_names:
                     label = candidate
                 elif require_labels:
                     raise DataError(f"label file missing for {scan}: expected {candidate}")
@@ -113,19 +115,26 @@ def scan_index(
     return records
 
 
+def _names(folder) -> set[str]:
+    """The names in a folder (one listing, not a request per file on a bucket)."""
+    return {p.name for p in folder.iterdir()} if folder.is_dir() else set()
+
+
 def read_points(path: str | os.PathLike, num_fields: int) -> np.ndarray:
-    """(N, num_fields) float32 from a raw float32 file; clear errors for bad files."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: scan file not found")
-    size = path.stat().st_size
+    """(N, num_fields) float32 from a raw float32 file (local or a URL, `storage`); clear
+    errors for bad files."""
+    path = storage.path(path)
+    try:
+        size = storage.size(path)
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise DataError(f"{path}: scan file not found") from None
     record = 4 * num_fields
     if size % record:
         raise DataError(
             f"{path}: truncated or not a {num_fields}-float point file "
             f"({size} bytes is not a multiple of {record})"
         )
-    return np.fromfile(path, dtype=np.float32).reshape(-1, num_fields)
+    return storage.fromfile(path, np.float32).reshape(-1, num_fields)
 
 
 def read_scan(path: str | os.PathLike) -> np.ndarray:
@@ -142,13 +151,14 @@ def read_label(path: str | os.PathLike, num_points: int | None = None):
 
     With `num_points`, a count mismatch with the scan is an error naming the file.
     """
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: label file not found")
-    size = path.stat().st_size
+    path = storage.path(path)
+    try:
+        size = storage.size(path)
+    except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
+        raise DataError(f"{path}: label file not found") from None
     if size % 4:
         raise DataError(f"{path}: truncated label file ({size} bytes is not a multiple of 4)")
-    raw = np.fromfile(path, dtype=np.uint32)
+    raw = storage.fromfile(path, np.uint32)
     if num_points is not None and raw.shape[0] != num_points:
         raise DataError(f"{path}: {raw.shape[0]} labels for a scan of {num_points} points")
     return (raw & 0xFFFF).astype(np.int32), (raw >> 16).astype(np.int32)
@@ -178,7 +188,7 @@ def write_predictions(
 ) -> pathlib.Path:
     """Write a benchmark submission file OUT/sequences/NN/predictions/XXXXXX.label
     (`write_label`)."""
-    path = pathlib.Path(out_dir) / "sequences" / sequence / "predictions" / f"{frame}.label"
+    path = storage.join(out_dir, "sequences", sequence, "predictions", f"{frame}.label")
     return write_label(path, semantic_train, instance, label_set)
 
 
@@ -200,9 +210,6 @@ def write_label(
         if instance.max(initial=0) > 0xFFFF:
             raise ValueError("instance ids must fit in 16 bits")
         raw = raw | (instance << np.uint32(16))
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".label.tmp")
-    raw.tofile(tmp)
-    os.replace(tmp, path)
+    path = storage.path(path)
+    storage.write_bytes(path, raw.tobytes())
     return path

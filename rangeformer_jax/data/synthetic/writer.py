@@ -9,6 +9,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from rangeformer_jax.data import storage
 from rangeformer_jax.data.synthetic.scan import generate_scan, scan_rng
 from rangeformer_jax.data.synthetic.sensors import MODES
 
@@ -23,9 +24,10 @@ class SemanticKittiLayout:
         (root / "sequences" / seq / "labels").mkdir(parents=True, exist_ok=True)
 
     def write(self, root: pathlib.Path, seq: str, index: int, points, sem, inst) -> None:
-        points.astype(np.float32).tofile(root / "sequences" / seq / "velodyne" / f"{index:06d}.bin")
+        velodyne = root / "sequences" / seq / "velodyne" / f"{index:06d}.bin"
+        storage.tofile(points.astype(np.float32), velodyne)
         label = (inst.astype(np.uint32) << 16) | sem.astype(np.uint32)
-        label.tofile(root / "sequences" / seq / "labels" / f"{index:06d}.label")
+        storage.tofile(label, root / "sequences" / seq / "labels" / f"{index:06d}.label")
 
     def where(self, sequences: Sequence[str]) -> str:
         """The written folders, relative to ROOT."""
@@ -41,8 +43,9 @@ class NuScenesLayout:
         (root / "samples" / "LIDAR_TOP").mkdir(parents=True, exist_ok=True)
 
     def write(self, root: pathlib.Path, seq: str, index: int, points, sem, inst) -> None:
-        points.astype(np.float32).tofile(
-            root / "samples" / "LIDAR_TOP" / f"syn_{seq}_{index:06d}.pcd.bin"
+        storage.tofile(
+            points.astype(np.float32),
+            root / "samples" / "LIDAR_TOP" / f"syn_{seq}_{index:06d}.pcd.bin",
         )
 
     def where(self, sequences: Sequence[str]) -> str:
@@ -91,7 +94,7 @@ def write_dataset(
         raise ValueError(f"mode: expected one of {list(MODES)}, got {mode!r}")
     layout = LAYOUTS[mode]
     sequences, counts = _scan_counts(sequences, scans_per_sequence)
-    root = pathlib.Path(root)
+    root = storage.path(root)
     for seq, n in zip(sequences, counts, strict=True):
         layout.prepare(root, seq)
         for i in range(n):

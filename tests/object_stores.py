@@ -1,0 +1,102 @@
+"""Local object-storage servers for the tests: Google's storage API (gcp-storage-emulator)
+and S3 (moto's server mode), each a subprocess on 127.0.0.1 with a bounded lifetime.
+
+A server exits on its own after `lifetime_s`, or within a second of the process that
+started it ending (a killed pytest leaves no server behind); `Server.stop` ends it at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import socket
+import subprocess
+import sys
+import time
+
+# The server process: a watchdog thread (lifetime, parent gone), then the server itself.
+_SERVER = r"""
+import os, sys, threading, time
+kind, port, lifetime, parent = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), int(sys.argv[4])
+def watchdog():
+    end = time.monotonic() + lifetime
+    while time.monotonic() < end and os.getppid() == parent:
+        time.sleep(0.5)
+    os._exit(3)
+threading.Thread(target=watchdog, daemon=True).start()
+if kind == "gcs":
+    from gcp_storage_emulator.server import create_server
+    create_server("127.0.0.1", port, in_memory=True).run()
+else:
+    from moto.server import main
+    main(["-H", "127.0.0.1", "-p", str(port)])
+"""
+
+MODULES = {"gcs": "gcp_storage_emulator", "s3": "moto.server"}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclasses.dataclass
+class Server:
+    kind: str  # "gcs" or "s3"
+    port: int
+    process: subprocess.Popen
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def scheme(self) -> str:
+        return "gs" if self.kind == "gcs" else "s3"
+
+    def environ(self) -> dict[str, str]:
+        """The variables that point the storage layer (and gcsfs / s3fs) at it."""
+        if self.kind == "gcs":
+            return {"STORAGE_EMULATOR_HOST": self.url}
+        return {
+            "AWS_ENDPOINT_URL_S3": self.url,
+            "AWS_ACCESS_KEY_ID": "testing",
+            "AWS_SECRET_ACCESS_KEY": "testing",
+            "AWS_DEFAULT_REGION": "us-east-1",
+        }
+
+    def wait_ready(self, timeout_s: float) -> None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"{self.kind} server exited ({self.process.returncode})")
+            with contextlib.suppress(OSError):
+                socket.create_connection(("127.0.0.1", self.port), 0.2).close()
+                return
+            time.sleep(0.05)
+        self.stop()
+        raise RuntimeError(f"{self.kind} server not listening on {self.url} in {timeout_s} s")
+
+    def stop(self) -> None:
+        if self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(5)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(5)
+
+
+def start(kind: str, lifetime_s: float = 900.0) -> Server:
+    """A `kind` server ("gcs" or "s3") starting on a free loopback port (not waited for:
+    `Server.wait_ready`)."""
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _SERVER, kind, str(port), str(lifetime_s), str(os.getpid())],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+    )
+    return Server(kind, port, proc)

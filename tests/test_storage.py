@@ -1,0 +1,257 @@
+"""Object storage (data/storage.py) against real servers on loopback: a GCS emulator and
+moto's S3 (conftest.object_stores, one each per session). The path layer's operations,
+checkpoints whose upload was cut short, the one-line errors, and the `test` model trained
+(interrupted and resumed), evaluated and run on a bucket equal to the same on local disk."""
+
+from __future__ import annotations
+
+import http.server
+import json
+import threading
+import uuid
+
+import chex
+import numpy as np
+import pytest
+from conftest import trained_run_config
+from object_stores import free_port
+
+from rangeformer_jax import checkpoint, evaluation, predict, train
+from rangeformer_jax.data import point_files, semantic_kitti, storage, synthetic
+
+
+def _fresh(bucket: str) -> storage.URLPath:
+    return storage.path(f"{bucket}/{uuid.uuid4().hex[:8]}")
+
+
+def test_path_layer_round_trip(bucket, tmp_path):
+    base = _fresh(bucket)
+    points = np.arange(40, dtype=np.float32).reshape(10, 4)
+    storage.tofile(points, base / "scans" / "a" / "000001.bin")
+    storage.write_bytes(base / "scans" / "000000.bin", points[:3].tobytes())
+    storage.write_text(base / "notes.txt", "hello\n")
+    np.save(tmp_path / "x.npy", points)
+    storage.write_bytes(base / "scans" / "b.npy", (tmp_path / "x.npy").read_bytes())
+
+    assert (base / "scans").is_dir() and not (base / "scans").is_file()
+    assert (base / "notes.txt").is_file() and (base / "notes.txt").read_text() == "hello\n"
+    assert not (base / "nothing").exists()
+    assert storage.size(base / "scans" / "000000.bin") == 48
+    np.testing.assert_array_equal(storage.fromfile(base / "scans/a/000001.bin", np.float32),
+                                  points.reshape(-1))  # fmt: skip
+    assert [p.name for p in base.iterdir()] == ["notes.txt", "scans"]
+    assert [p.name for p in (base / "scans").glob("*.bin")] == ["000000.bin"]
+    assert [str(p) for p in storage.glob(f"{base}/scans/**/*.bin")] == [
+        f"{base}/scans/000000.bin", f"{base}/scans/a/000001.bin"]  # fmt: skip
+    # the readers: a glob, a folder, each format; a scan's reader and its error lines
+    files = point_files.expand_inputs(f"{base}/scans")
+    assert [p.name for p in files] == ["000000.bin", "000001.bin", "b.npy"]
+    np.testing.assert_array_equal(point_files.read_point_file(files[2]), points)
+    np.testing.assert_array_equal(semantic_kitti.read_scan(files[1]), points)
+    storage.write_bytes(base / "scans" / "bad.bin", b"x" * 18)
+    with pytest.raises(semantic_kitti.DataError, match=r"/scans/bad.bin: truncated .*\(18 bytes"):
+        semantic_kitti.read_scan(base / "scans" / "bad.bin")
+    with pytest.raises(semantic_kitti.DataError, match=f"{base}/no.bin: scan file not found"):
+        semantic_kitti.read_scan(f"{base}/no.bin")
+    with storage.local_copy(base / "scans" / "b.npy") as local:
+        np.testing.assert_array_equal(np.load(local), points)
+    (base / "notes.txt").unlink()
+    assert not (base / "notes.txt").exists()
+    # the synthetic generator's bytes are the same in a bucket as on disk
+    synthetic.write_dataset(base / "gen", ["00"], [1], seed=3)
+    synthetic.write_dataset(tmp_path / "gen", ["00"], [1], seed=3)
+    for rel in ("sequences/00/velodyne/000000.bin", "sequences/00/labels/000000.label"):
+        assert (base / "gen" / rel).read_bytes() == (tmp_path / "gen" / rel).read_bytes()
+
+
+def test_local_paths_stay_pathlib(tmp_path):
+    # local files take today's path: pathlib and np.fromfile, no fsspec
+    assert type(storage.path(str(tmp_path))) is type(tmp_path)
+    assert not storage.is_url(tmp_path / "gs:" / "x") and storage.is_url("s3://b/k")
+
+
+def test_a_cut_short_checkpoint_upload_is_never_restored(bucket):
+    remote = _fresh(bucket) / "checkpoints"
+    ckpt = checkpoint.Checkpoints(remote, keep=3, async_save=True)
+    for step in (1, 2):
+        ckpt.save(step, {"w": np.full(3, float(step), np.float32)}, {"pos": step})
+    ckpt.close()
+    assert checkpoint.complete_steps(remote) == {1, 2}
+    # step 2's upload cut short: its marker and one of its objects are missing
+    (remote / f"2{checkpoint.COMPLETE_SUFFIX}").unlink()
+    next(iter((remote / "2").rglob("*"))).unlink()
+    ckpt = checkpoint.Checkpoints(remote, keep=3, async_save=False)
+    try:
+        assert ckpt.all_steps() == [1]
+        state, data, step = ckpt.restore({"w": np.zeros(3, np.float32)})
+        assert step == 1 and data == {"pos": 1}
+        np.testing.assert_array_equal(state["w"], np.ones(3, np.float32))
+        ckpt.save(2, {"w": np.full(3, 5.0, np.float32)}, {"pos": 5})  # saved again: whole
+    finally:
+        ckpt.close()
+    ckpt = checkpoint.Checkpoints(remote, keep=3, async_save=False)
+    try:
+        state, data, step = ckpt.restore({"w": np.zeros(3, np.float32)})
+        assert step == 2 and data == {"pos": 5} and state["w"][0] == 5.0
+    finally:
+        ckpt.close()
+
+
+# ----------------------------------------------------------------------------- errors
+
+
+def _one_line(err: Exception, *parts: str) -> str:
+    import launch
+
+    msg = str(err)
+    assert isinstance(err, launch.expected_errors()), (type(err), msg)
+    assert "\n" not in msg and all(p in msg for p in parts), msg
+    return msg
+
+
+def test_missing_bucket_and_object_are_one_line(bucket, run_config, tmp_path):
+    scheme = bucket.split("://")[0]
+    nob = f"{scheme}://no-such-bucket-{uuid.uuid4().hex[:6]}"
+    with pytest.raises(storage.StorageError) as e:
+        semantic_kitti.read_scan(f"{nob}/sequences/00/velodyne/000000.bin")
+    _one_line(e.value, f"{nob}/sequences/00/velodyne/000000.bin", f"bucket {nob} does not exist")
+    # a workdir in a missing bucket fails before anything is generated or trained
+    with pytest.raises(storage.StorageError) as e:
+        train.train_and_evaluate(run_config(tmp_path), f"{nob}/run")
+    _one_line(e.value, f"bucket {nob} does not exist")
+    with pytest.raises(FileNotFoundError) as e:  # eval of a workdir that is not there
+        evaluation.evaluate_workdir(None, f"{bucket}/no-such-run")
+    _one_line(e.value, f"{bucket}/no-such-run/config.json", "no config.json")
+    c = run_config(f"{bucket}/no-such-dataset")
+    with pytest.raises(semantic_kitti.DataError) as e:
+        train.train_and_evaluate(c, tmp_path / "run")
+    _one_line(e.value, f"{bucket}/no-such-dataset does not exist")
+
+
+_GCS_DENIED = b'{"error": {"code": 403, "message": "caller does not have storage.objects.get"}}'
+_S3_DENIED = b"<Error><Code>AccessDenied</Code><Message>Access Denied</Message></Error>"
+
+
+class _Denied(http.server.BaseHTTPRequestHandler):
+    """Answers every request as a store answers refused credentials."""
+
+    def _deny(self):
+        gcs = "/storage/v1/" in self.path or "/download/" in self.path
+        body = _GCS_DENIED if gcs else _S3_DENIED
+        self.send_response(403)
+        self.send_header("Content-Length", str(len(body)))
+        self.end_headers()
+        if self.command != "HEAD":
+            self.wfile.write(body)
+
+    do_GET = do_HEAD = do_PUT = do_POST = _deny
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.mark.parametrize("scheme", ["gs", "s3"])
+def test_denied_credentials_and_unreachable_endpoint_are_one_line(scheme, monkeypatch):
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Denied)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    var = "STORAGE_EMULATOR_HOST" if scheme == "gs" else "AWS_ENDPOINT_URL_S3"
+    url = f"{scheme}://private/sequences/00/velodyne/000000.bin"
+    try:
+        monkeypatch.setenv(var, f"http://127.0.0.1:{server.server_port}")
+        for key in ("AWS_ACCESS_KEY_ID", "AWS_SECRET_ACCESS_KEY"):
+            monkeypatch.setenv(key, "refused")
+        monkeypatch.setenv("AWS_DEFAULT_REGION", "us-east-1")
+        with pytest.raises(storage.StorageError) as e:
+            semantic_kitti.read_scan(url)
+        _one_line(e.value, url, "access denied")
+    finally:
+        server.shutdown()
+        server.server_close()
+    closed = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    monkeypatch.setenv(var, closed)
+    with pytest.raises(storage.StorageError) as e:
+        semantic_kitti.read_scan(url)
+    _one_line(e.value, f"{scheme}:// endpoint {closed} unreachable")
+
+
+def test_launch_prints_a_bucket_error_as_one_line_with_status_2(object_stores, capsys):
+    import launch
+
+    nob = f"gs://no-such-bucket-{uuid.uuid4().hex[:6]}"
+    launch.parse_flags(["launch.py", "--config=configs/demo.py:test", f"--workdir={nob}/run"])
+    try:
+        with pytest.raises(SystemExit) as e:
+            launch.main([])
+    finally:
+        launch.FLAGS.unparse_flags()
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1] == f"error: {nob}/run: bucket {nob} does not exist", err[-3:]
+
+
+# ----------------------------------------------------------------------------- a run
+
+
+@pytest.fixture(scope="module")
+def local_outputs(trained_run, tmp_path_factory):
+    """Eval and predict (a split; a glob of files) of the session's local trained run."""
+    cfg, workdir, result = trained_run
+    out = tmp_path_factory.mktemp("local_outputs")
+    scans = f"{cfg.data.root}/sequences/01/velodyne/*.bin"
+    return _eval_and_predict(workdir, out, scans) + (result,)
+
+
+def _eval_and_predict(workdir, out, scans) -> tuple:
+    ev = evaluation.evaluate_workdir(None, workdir)
+    assert predict.predict_workdir(None, workdir, storage.join(out, "split"), split="val") == []
+    assert predict.predict_files(None, workdir, scans, storage.join(out, "files")) == []
+    return ev, out
+
+
+def _files(root) -> dict[str, bytes]:
+    root = storage.path(root)
+    prefix = len(str(root)) + 1
+    return {str(p)[prefix:]: p.read_bytes() for p in root.rglob("*") if storage.is_url(p)
+            or p.is_file()}  # fmt: skip
+
+
+@pytest.mark.xdist_group("trained_run")  # reads the session's trained run
+def test_a_run_in_a_bucket_equals_the_run_on_local_disk(
+    bucket, trained_run, local_outputs, synthetic_root
+):
+    cfg, local_dir, _ = trained_run
+    local_ev, local_out, local_result = local_outputs
+    base = _fresh(bucket)
+    storage.upload_tree(synthetic_root, base / "data")
+    c = trained_run_config(base / "data")
+    workdir = base / "run"
+    c.train.stop_at_step = 2  # interrupted after its first checkpoint, then resumed
+    train.train_and_evaluate(c, workdir)
+    assert checkpoint.complete_steps(workdir / "checkpoints") == {2}
+    c.train.stop_at_step = -1
+    result = train.train_and_evaluate(c, workdir)
+    assert result == local_result
+    # every line of the metrics, the checkpoints' weights, the final table
+    assert (workdir / "metrics.jsonl").read_text() == (local_dir / "metrics.jsonl").read_text()
+    assert checkpoint.complete_steps(workdir / "checkpoints") == {2, 4}
+    a, _, sa = checkpoint.restore_variables(local_dir, "latest")
+    b, _, sb = checkpoint.restore_variables(workdir, "latest")
+    assert sa == sb == 4
+    chex.assert_trees_all_equal(a, b)
+    for name in ("final_metrics.json", "final_metrics.txt"):
+        assert (workdir / name).read_bytes() == (local_dir / name).read_bytes()
+    assert [p.name for p in (workdir / "tensorboard").iterdir()]
+    # eval and predict read the bucket's workdir and data, and write to the bucket
+    ev, out = _eval_and_predict(workdir, base / "out", f"{base}/data/sequences/01/velodyne/*.bin")
+    assert ev == local_ev
+    for name in ("eval/val_knn.json", "eval/val_knn.txt"):
+        assert (workdir / name).read_bytes() == (local_dir / name).read_bytes()
+    ours, theirs = _files(out), _files(local_out)
+    assert sorted(ours) == sorted(theirs) and any(k.endswith(".label") for k in ours)
+    for name, data in ours.items():
+        if name.endswith("settings.json"):  # the input's name differs: the rest must not
+            a_set, b_set = json.loads(data), json.loads(theirs[name])
+            a_set.pop("input", None), b_set.pop("input", None)
+            assert a_set == b_set, name
+        else:
+            assert data == theirs[name], name
