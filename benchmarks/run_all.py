@@ -340,6 +340,16 @@ BENCHES = (
         "Paper: RangeAug increases accuracy and robustness (§3.2; robustness not measured). "
         "Robo3D (SemanticKITTI-C): MinkUNet-18 mCE 100 %, mRR 81.9 %.",
     ),
+    Bench(
+        "storage",
+        "Reading scans through the path layer: local disk and object stores on loopback",
+        ("--reps", "30"),
+        ("--reps", "3"),
+        "The scan reader (`semantic_kitti.read_scan`, through `data/storage.py`) against a "
+        "bare np.fromfile of the same real scans; then the same scans read from a GCS "
+        "emulator and moto's S3 server on 127.0.0.1 (no injected latency: the loopback "
+        "servers' own cost). Target: local reads within 5% of np.fromfile.",
+    ),
 )
 BY_NAME = {b.name: b for b in BENCHES}
 

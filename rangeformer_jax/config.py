@@ -105,6 +105,9 @@ def data_config() -> ml_collections.ConfigDict:
     # of what a model was trained on: eval and predict take it from the workdir.
     c.normalization = "dataset"
     c.num_workers = 0  # grain worker processes (0 = in the main process)
+    # A training scan or label file whose size does not fit (data/scan_check.py, checked
+    # before step 1): "stop" the run naming them, or "skip" them (counted in the metrics).
+    c.on_bad_scan = "stop"
     c.read_threads = 1  # threads per process reading and transforming records
     c.prefetch = 2  # batches buffered per process / worker
     return c
@@ -453,6 +456,8 @@ def validate_config(config: ml_collections.ConfigDict, num_devices: int | None =
         models.check_model_config(config.model)
     except ValueError as e:
         raise ConfigError(str(e)) from None
+    if config.data.get("on_bad_scan", "stop") not in ("stop", "skip"):
+        raise ConfigError(f"config.data.on_bad_scan={config.data.on_bad_scan!r}: stop or skip")
     if config.optim.name not in ("adamw", "sgd"):
         raise ConfigError(f"config.optim.name={config.optim.name!r}: choose adamw or sgd")
     if config.optim.get("decay_on", "weights") not in ("weights", "all"):

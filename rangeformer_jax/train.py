@@ -578,6 +578,9 @@ def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
         state, _ = init_from(config, state, shardings, workdir)
     step_fn = make_train_step(config, model, tx, mesh, shardings)
     mlog = MetricsLog(workdir, config.train.tensorboard)
+    if loader.skipped_scans:  # data.on_bad_scan=skip: counted in the run's metrics
+        counts = {"skipped_scans": len(loader.skipped_scans), "train_scans": loader.num_scans}
+        mlog.write(int(jax.device_get(state.step)), "data", counts)
     return Run(config, mesh, loader, steps, model, state, shardings, step_fn, ckpt, mlog)
 
 

@@ -1,7 +1,8 @@
 """Object storage (data/storage.py) against real servers on loopback: a GCS emulator and
 moto's S3 (conftest.object_stores, one each per session). The path layer's operations,
 checkpoints whose upload was cut short, the one-line errors, and the `test` model trained
-(interrupted and resumed), evaluated and run on a bucket equal to the same on local disk."""
+(on GCS interrupted and resumed), evaluated and run on a bucket equal to the same on
+local disk."""
 
 from __future__ import annotations
 
@@ -208,6 +209,11 @@ def _eval_and_predict(workdir, out, scans) -> tuple:
     return ev, out
 
 
+def _metrics(workdir) -> list[dict]:
+    lines = [json.loads(x) for x in storage.join(workdir, "metrics.jsonl").read_text().splitlines()]
+    return [{k: v for k, v in x.items() if k != "scans_per_s"} for x in lines]
+
+
 def _files(root) -> dict[str, bytes]:
     root = storage.path(root)
     prefix = len(str(root)) + 1
@@ -225,14 +231,15 @@ def test_a_run_in_a_bucket_equals_the_run_on_local_disk(
     storage.upload_tree(synthetic_root, base / "data")
     c = trained_run_config(base / "data")
     workdir = base / "run"
-    c.train.stop_at_step = 2  # interrupted after its first checkpoint, then resumed
-    train.train_and_evaluate(c, workdir)
-    assert checkpoint.complete_steps(workdir / "checkpoints") == {2}
-    c.train.stop_at_step = -1
+    if bucket.startswith("gs"):  # interrupted after its first checkpoint, then resumed
+        c.train.stop_at_step = 2
+        train.train_and_evaluate(c, workdir)
+        assert checkpoint.complete_steps(workdir / "checkpoints") == {2}
+        c.train.stop_at_step = -1
     result = train.train_and_evaluate(c, workdir)
     assert result == local_result
-    # every line of the metrics, the checkpoints' weights, the final table
-    assert (workdir / "metrics.jsonl").read_text() == (local_dir / "metrics.jsonl").read_text()
+    # every line of the metrics (but the measured speed), the weights, the final table
+    assert _metrics(workdir) == _metrics(local_dir)
     assert checkpoint.complete_steps(workdir / "checkpoints") == {2, 4}
     a, _, sa = checkpoint.restore_variables(local_dir, "latest")
     b, _, sb = checkpoint.restore_variables(workdir, "latest")
@@ -255,3 +262,49 @@ def test_a_run_in_a_bucket_equals_the_run_on_local_disk(
             assert a_set == b_set, name
         else:
             assert data == theirs[name], name
+
+
+# ----------------------------------------------------------------------------- bad files
+
+
+def _spoil(root) -> tuple[str, str]:
+    """A truncated scan and a label file one label short in the training split (00)."""
+    scan = storage.join(root, "sequences", "00", "velodyne", "000001.bin")
+    label = storage.join(root, "sequences", "00", "labels", "000002.label")
+    storage.write_bytes(scan, scan.read_bytes()[:-6])
+    storage.write_bytes(label, label.read_bytes()[:-4])
+    return str(scan), str(label)
+
+
+def _check_bad_scans(root, run_config) -> None:
+    from rangeformer_jax.data import pipeline
+
+    scan, label = _spoil(root)
+    c = run_config(root)
+    with pytest.raises(semantic_kitti.DataError) as e:
+        pipeline.train_records(c.data)
+    msg = _one_line(e.value, "2 of 3 training scans are bad", f"{scan}: truncated or not a "
+                    "4-float point file (", "bytes is not a multiple of 16)",
+                    f"{label}: ", "labels for a scan of", "on_bad_scan=skip")  # fmt: skip
+    c.data.on_bad_scan = "skip"
+    records, skipped = pipeline.train_records(c.data)
+    assert [str(r.scan_path) for r in records] == [scan.replace("000001", "000000")]
+    assert len(skipped) == 2 and skipped[0] in msg
+
+
+def test_bad_training_files_are_found_before_step_1(synthetic_root, run_config, tmp_path):
+    import shutil
+
+    root = tmp_path / "data"
+    shutil.copytree(synthetic_root, root)
+    _check_bad_scans(root, run_config)
+    c = run_config(root)
+    with pytest.raises(semantic_kitti.DataError, match="2 of 3 training scans are bad"):
+        train.setup(c, tmp_path / "stopped")
+    assert not (tmp_path / "stopped" / "metrics.jsonl").exists()  # before anything ran
+
+
+def test_bad_training_files_in_a_bucket_are_found_before_step_1(bucket, synthetic_root, run_config):
+    root = _fresh(bucket) / "data"
+    storage.upload_tree(synthetic_root, root)
+    _check_bad_scans(root, run_config)

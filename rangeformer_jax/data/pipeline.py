@@ -312,6 +312,7 @@ class TrainLoader:
         self._it = iter(dataset)
         self.num_scans = num_scans
         self.steps_per_epoch = steps_per_epoch
+        self.skipped_scans: list[str] = []
 
     def __iter__(self):
         return self
@@ -372,9 +373,19 @@ def _to_iter(ds: grain.MapDataset, data, num_workers: int | None) -> grain.IterD
     return it
 
 
+def train_records(data) -> tuple[list, list[str]]:
+    """(the training split's records, the bad files left out): `scan_check.checked` with
+    data.on_bad_scan, before the first step."""
+    from rangeformer_jax.data import scan_check
+
+    records = datasets.get(data.dataset).scan_records(data, "train", require_labels=True)
+    return scan_check.checked(records, data.get("on_bad_scan", "stop"))
+
+
 def make_train_dataset(
-    data, batch_size: int, seed: int | None = None, process: tuple[int, int] | None = None
-) -> tuple[grain.MapDataset, int, int]:
+    data, batch_size: int, seed: int | None = None, process: tuple[int, int] | None = None,
+    records: list | None = None,
+) -> tuple[grain.MapDataset, int, int]:  # fmt: skip
     """The training stream as a random-access grain.MapDataset of batches.
 
     The global stream position k (an infinite repeat of seeded per-epoch shuffles) maps to
@@ -388,6 +399,7 @@ def make_train_dataset(
       batch_size: global batch size (all processes); must divide by the process count.
       seed: defaults to data.seed.
       process: (index, count), default (jax.process_index(), jax.process_count()).
+      records: the scans (default `train_records(data)`'s).
     Returns:
       (dataset of per-process batches, number of scans, steps per epoch).
     """
@@ -397,7 +409,7 @@ def make_train_dataset(
         raise ValueError(
             f"batch_size {batch_size} must be a positive multiple of the process count {p_count}"
         )
-    records = datasets.get(data.dataset).scan_records(data, "train", require_labels=True)
+    records = train_records(data)[0] if records is None else records
     n = len(records)
     # Position k of the infinite stream -> (scan, epoch) inside TrainTransform.scan_at.
     local = batch_size // p_count
@@ -419,8 +431,11 @@ def make_train_loader(
     Yields dicts with the training keys of the module table, leading axis
     batch_size // process_count. `num_workers` overrides data.num_workers.
     """
-    ds, n, steps = make_train_dataset(data, batch_size, seed, process)
-    return TrainLoader(_to_iter(ds, data, num_workers), n, steps)
+    records, skipped = train_records(data)
+    ds, n, steps = make_train_dataset(data, batch_size, seed, process, records)
+    loader = TrainLoader(_to_iter(ds, data, num_workers), n, steps)
+    loader.skipped_scans = skipped  # data.on_bad_scan=skip: the files left out
+    return loader
 
 
 # ----------------------------------------------------------------------------- evaluation

@@ -368,6 +368,35 @@ def size(p) -> int:
     return st.st_size
 
 
+def sizes(folders) -> dict[str, int]:
+    """{str(path): bytes} of the files directly in each folder: one listing per folder,
+    the folders listed in parallel (no request per file on a bucket). A missing folder
+    lists nothing."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def one(folder) -> dict[str, int]:
+        folder = path(folder)
+        if isinstance(folder, URLPath):
+            with _errors(str(folder)):
+                try:
+                    entries = folder.fs.ls(folder.key, detail=True)
+                except FileNotFoundError:
+                    return {}
+            return {f"{folder.scheme}://{e['name'].rstrip('/')}": int(e.get("size") or 0)
+                    for e in entries if e.get("type") == "file"}  # fmt: skip
+        try:
+            with os.scandir(folder) as it:
+                return {str(folder / e.name): e.stat().st_size for e in it if e.is_file()}
+        except FileNotFoundError:
+            return {}
+
+    out: dict[str, int] = {}
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        for d in pool.map(one, sorted(folders, key=str)):
+            out.update(d)
+    return out
+
+
 def write_bytes(p, data: bytes) -> None:
     """The whole of `data` at `p` or nothing: locally a temporary file renamed over it,
     on a URL one upload (an object appears complete or not at all)."""
