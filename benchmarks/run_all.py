@@ -348,7 +348,8 @@ BENCHES = (
         "The scan reader (`semantic_kitti.read_scan`, through `data/storage.py`) against a "
         "bare np.fromfile of the same real scans; then the same scans read from a GCS "
         "emulator and moto's S3 server on 127.0.0.1 (no injected latency: the loopback "
-        "servers' own cost). Target: local reads within 5% of np.fromfile.",
+        "servers' own cost). Target: local reads within 5% of np.fromfile in CPU time "
+        "(the wall time of a shared machine counts the waits for a core).",
     ),
 )
 BY_NAME = {b.name: b for b in BENCHES}

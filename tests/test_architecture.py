@@ -24,6 +24,7 @@ PACKAGE = REPO / "rangeformer_jax"
 LAYERS = {
     "rangeformer_jax": 0,
     "rangeformer_jax.data": 0,
+    "rangeformer_jax.data.storage": 0,  # the path layer: every file and object goes through it
     "rangeformer_jax.models": 1,
     "rangeformer_jax.config": 2,
     "rangeformer_jax.losses": 3,
@@ -220,3 +221,18 @@ def test_kitti_presets_and_arguments():
     assert paper.data.width == 2048 and paper.model.dtype == "bfloat16"
     with pytest.raises(ValueError, match="choose from"):
         kitti.get_config("variant=tiny,smaple=True")
+
+
+def test_object_storage_is_reached_through_the_path_layer_only():
+    """gs:// and s3:// are one module's business (data/storage.py), not per-module branches."""
+    libraries = {"fsspec", "gcsfs", "s3fs", "etils", "boto3", "botocore", "google"}
+    hits = []
+    for p in PACKAGE.rglob("*.py"):
+        if p.name == "storage.py" and p.parent.name == "data":
+            continue
+        for node in ast.walk(ast.parse(p.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names = [node.module]
+            hits += [f"{p.relative_to(REPO)}: {n}" for n in names if n.split(".")[0] in libraries]
+    assert not hits, "\n".join(hits)

@@ -12,12 +12,13 @@ import threading
 import uuid
 
 import chex
+import jax
 import numpy as np
 import pytest
 from conftest import trained_run_config
 from object_stores import free_port
 
-from rangeformer_jax import checkpoint, evaluation, predict, train
+from rangeformer_jax import checkpoint, evaluation, predict, pretrained, train
 from rangeformer_jax.data import point_files, semantic_kitti, storage, synthetic
 
 
@@ -221,6 +222,7 @@ def _files(root) -> dict[str, bytes]:
             or p.is_file()}  # fmt: skip
 
 
+@pytest.mark.slow  # trains: out of the fast subset
 @pytest.mark.xdist_group("trained_run")  # reads the session's trained run
 def test_a_run_in_a_bucket_equals_the_run_on_local_disk(
     bucket, trained_run, local_outputs, synthetic_root
@@ -245,14 +247,23 @@ def test_a_run_in_a_bucket_equals_the_run_on_local_disk(
     b, _, sb = checkpoint.restore_variables(workdir, "latest")
     assert sa == sb == 4
     chex.assert_trees_all_equal(a, b)
+    # model.init_from a bucket's workdir loads its best checkpoint, as from local disk
+    best, _, step = checkpoint.restore_variables(local_dir, "best")
+    loaded, report = pretrained.load_variables(workdir, c.model, best)
+    chex.assert_trees_all_equal(loaded, jax.device_get(best))
+    assert f"init_from {workdir} (workdir, step {step})" in report
     for name in ("final_metrics.json", "final_metrics.txt"):
         assert (workdir / name).read_bytes() == (local_dir / name).read_bytes()
     assert [p.name for p in (workdir / "tensorboard").iterdir()]
     # eval and predict read the bucket's workdir and data, and write to the bucket
     ev, out = _eval_and_predict(workdir, base / "out", f"{base}/data/sequences/01/velodyne/*.bin")
     assert ev == local_ev
-    for name in ("eval/val_knn.json", "eval/val_knn.txt"):
-        assert (workdir / name).read_bytes() == (local_dir / name).read_bytes()
+    # the files eval wrote: the local eval's result (other tests add to the local eval/)
+    evals = _files(workdir / "eval")
+    assert sorted(evals) == [f"{ev['settings']['split']}_knn.{x}" for x in ("json", "txt")]
+    for name, data in evals.items():
+        want = json.dumps(local_ev, indent=2) if name.endswith("json") else local_ev["table"]
+        assert data.decode() == want + "\n", name
     ours, theirs = _files(out), _files(local_out)
     assert sorted(ours) == sorted(theirs) and any(k.endswith(".label") for k in ours)
     for name, data in ours.items():
