@@ -89,7 +89,7 @@ class Server:
                 self.process.wait(5)
 
 
-def start(kind: str, lifetime_s: float = 900.0) -> Server:
+def start(kind: str, lifetime_s: float = 3600.0) -> Server:
     """A `kind` server ("gcs" or "s3") starting on a free loopback port (not waited for:
     `Server.wait_ready`)."""
     port = free_port()

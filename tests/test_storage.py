@@ -21,6 +21,10 @@ from object_stores import free_port
 from rangeformer_jax import checkpoint, evaluation, predict, pretrained, train
 from rangeformer_jax.data import point_files, semantic_kitti, storage, synthetic
 
+# One worker for the module (--dist loadgroup): one pair of servers per test session, and
+# the session's trained run (conftest.trained_run) that the bucket run is compared with.
+pytestmark = pytest.mark.xdist_group("trained_run")
+
 
 def _fresh(bucket: str) -> storage.URLPath:
     return storage.path(f"{bucket}/{uuid.uuid4().hex[:8]}")
@@ -223,7 +227,6 @@ def _files(root) -> dict[str, bytes]:
 
 
 @pytest.mark.slow  # trains: out of the fast subset
-@pytest.mark.xdist_group("trained_run")  # reads the session's trained run
 def test_a_run_in_a_bucket_equals_the_run_on_local_disk(
     bucket, trained_run, local_outputs, synthetic_root
 ):
