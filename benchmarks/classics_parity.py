@@ -29,6 +29,7 @@ import io
 import pathlib
 import sys
 import types
+import warnings
 
 import numpy as np
 import yaml
@@ -423,6 +424,197 @@ def forward_parity(name: str, kitti_root) -> dict:
         got = fwd(variables, x)
         logits = (got[0] if train else got)["logits"]
         out["train" if train else "eval"] = float(np.abs(jax.nn.softmax(logits, -1) - want).max())
+    return out
+
+
+# ----------------------------------------------------------------- their trainers
+# The recipe each trainer runs: lidar-bonnetal's (one trainer for DarkNet21 / 53 and
+# SqueezeSeg / V2: the network comes from the arch config) and SalsaNext's.
+RECIPE_TREES = {"rangenet": "lidar_bonnetal", "salsanext": "salsanext"}
+# The arch config lidar-bonnetal's trainer runs by default: its recipe is the same code for
+# every arch config (their numbers: tests/test_classics.py), so the network with the
+# cheapest compile (no BatchNorm; SalsaNext's recipe runs its BatchNorms).
+BONNETAL_ARCH = "squeezeseg"
+
+
+def _label_config() -> dict:
+    """Their semantic-kitti.yaml (content, learning map, ignore), as the trainers read it."""
+    return yaml.safe_load((LABELS_YAML / "semantic-kitti.yaml").read_text())
+
+
+@contextlib.contextmanager
+def trainer_class(tree: str):
+    """Their ``trainer.Trainer`` (lidar-bonnetal's or SalsaNext's, unmodified), its imports
+    served from the reference tree while the context lasts. What it needs and the tree
+    does not hold or this machine cannot run is stood in by the smallest object with the
+    interface it uses: TensorBoard's logger (TensorFlow), the SyncBN converter,
+    torchvision, the average meter (training_parity's, which keeps each value) and the
+    dataset parser (training_parity's: class count, label map, batches per epoch), the
+    last through an ``imp`` whose ``load_source`` returns it for their parser's path and
+    loads every other file (backbones, decoders) as ``imp`` does."""
+    import imp as real_imp
+
+    m = training_parity._module
+    parser = m("parserModule", Parser=training_parity._Parser)
+    imp = m("imp", load_source=lambda name, path, *a: (
+        parser if name == "parserModule" else real_imp.load_source(name, path, *a)))  # fmt: skip
+    with reference_code(tree) as load, training_parity.served_modules() as serve:
+        served = {
+            "imp": imp,
+            "common.logger": m("common.logger", Logger=lambda *a, **k: None),
+            "common.avgmeter": m("common.avgmeter", AverageMeter=training_parity._Meter),
+            "common.sync_batchnorm": m("common.sync_batchnorm"),
+            "common.sync_batchnorm.batchnorm": m("bn", convert_model=lambda model: model),
+        }
+        try:
+            import torchvision  # noqa: F401
+        except ImportError:
+            served["torchvision"] = m("torchvision")
+            served["torchvision.transforms"] = served["torchvision"].transforms = m("tvt")
+        for name, module in served.items():
+            serve(name, module)
+        yield load("tasks/semantic/modules/trainer.py", f"_peer_trainer_{tree}").Trainer
+
+
+def trainer_arch(network: str, lr_scale: float, name: str = BONNETAL_ARCH) -> dict:
+    """The arch config their trainer runs: lidar-bonnetal's NAME.yaml at the crops' size
+    (its stub pass), or for SalsaNext darknet53.yaml's sensor with the train section of
+    configs/kitti_salsanext.py (SalsaNext's own arch config is not among the reference
+    files). Changed: every dropout 0 (torch's dropout masks cannot be reproduced), the
+    batch, the learning rate x `lr_scale`, and what only logs."""
+    from configs import kitti_salsanext
+
+    size = (training_parity.ROWS.stop - training_parity.ROWS.start, 32)
+    if network == "salsanext":
+        arch = arch_config("darknet53", size)
+        c = kitti_salsanext.get_config()
+        o, s = c.optim, c.schedule
+        arch["train"].update(lr=o.learning_rate, batch_size=o.batch_size, momentum=o.momentum,
+                             w_decay=o.weight_decay, wup_epochs=s.warmup_epochs,
+                             lr_decay=s.lr_decay)  # fmt: skip
+    else:
+        arch = arch_config(name, size, dropout=0.0)
+    t = arch["train"]
+    t["lr"] *= lr_scale
+    t.update(batch_size=training_parity.BATCH, max_epochs=1, workers=0, show_scans=False,
+             save_scans=False, report_batch=training_parity.STEPS)  # fmt: skip
+    return arch
+
+
+def run_trainer(network, workdir, batches, lr_scale, arch=BONNETAL_ARCH, seed=0, perturb=0.0):
+    """Their Trainer's ``train_epoch`` on `batches` (float32, CPU): (initial state_dict,
+    per-step records, trained model). `perturb` as training_parity.run_cenet_trainer's."""
+    torch = _torch()
+    tp = training_parity
+    quiet = contextlib.redirect_stdout(io.StringIO())
+    with trainer_class(RECIPE_TREES[network]) as Trainer, quiet, warnings.catch_warnings():
+        # torch's check of the scheduler's call order cannot see through recording_step
+        warnings.filterwarnings("ignore", ".*optimizer.step()", UserWarning)
+        torch.manual_seed(seed)
+        arch_cfg = trainer_arch(network, lr_scale, arch)
+        trainer = Trainer(arch_cfg, _label_config(), "", str(workdir))
+        for module in trainer.model.modules():  # SalsaNext's rates are built in
+            if isinstance(module, torch.nn.Dropout2d):
+                module.p = 0.0
+        initial = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
+        if perturb:
+            g = torch.Generator().manual_seed(seed + 1)
+            with torch.no_grad():
+                for p in trainer.model.parameters():
+                    p.mul_(1 + perturb * torch.randn(p.shape, generator=g))
+        ce = tp._Recorder(trainer.criterion)
+        if network == "salsanext":
+            trainer.ls = tp._Recorder(trainer.ls)
+        lrs, step = [], trainer.optimizer.step
+
+        def recording_step(*args, **kwargs):
+            lrs.append(trainer.optimizer.param_groups[0]["lr"])
+            return step(*args, **kwargs)
+
+        trainer.optimizer.step = recording_step
+        loader = [
+            (
+                torch.from_numpy(np.ascontiguousarray(b["peer_input"])),
+                torch.from_numpy(np.ascontiguousarray(b["range_image"][..., 5] > 0.5)),
+                torch.from_numpy(b["label"].astype(np.int64)),
+                *([None] * 12),
+            )
+            for b in batches
+        ]
+        tp._Meter.made.clear()
+        trainer.train_epoch(
+            train_loader=loader, model=trainer.model, criterion=ce,
+            optimizer=trainer.optimizer, epoch=0,
+            evaluator=sys.modules["tasks.semantic.modules.ioueval"].iouEval(K, "cpu", [0]),
+            scheduler=trainer.scheduler, color_fn=None, report=tp.STEPS, show_scans=False,
+        )  # fmt: skip
+    # its own per-batch timer (lidar-bonnetal's train_epoch makes it first)
+    timer = trainer.batch_time_t if network == "salsanext" else tp._Meter.made[0]
+    records = {
+        "loss": np.asarray(ce.values) + (
+            np.asarray(trainer.ls.values) if network == "salsanext" else 0.0),
+        "ce": np.asarray(ce.values)[:, None],
+        "lr": np.asarray(lrs),
+        "class_weights": trainer.loss_w.numpy(),
+        "step_s": np.asarray(timer.history),
+    }  # fmt: skip
+    if network == "salsanext":
+        records["lovasz"] = np.asarray(trainer.ls.values)[:, None]
+    return initial, records, trainer.model
+
+
+def recipe_config(network: str, lr_scale: float, arch: str = BONNETAL_ARCH):
+    """configs/kitti_rangenet.py:ARCH (kitti_salsanext.py) as their trainer runs
+    here: dropout 0, batch 2, the learning rate x `lr_scale`."""
+    from configs import kitti_rangenet, kitti_salsanext
+
+    if network == "salsanext":
+        c = kitti_salsanext.get_config()
+        drop = {"dropout": 0.0}
+    else:
+        c = kitti_rangenet.get_config(arch)
+        drop = {"dropout": 0.0, "head_dropout": 0.0}
+    c.model.overrides = {**c.model.overrides, **drop}
+    c.optim.batch_size, c.mesh.data = training_parity.BATCH, 1
+    c.optim.learning_rate *= lr_scale
+    return c
+
+
+def recipe_training_parity(network, batches, workdir, lr_scale=None, arch=BONNETAL_ARCH) -> dict:
+    """Their trainer, the same from weights changed by training_parity.PERTURB, and our
+    train step with the recipe's config from the trainer's initialisation
+    (training_parity.compared), plus both sides' class weights ("class_weights")."""
+    import jax
+    import jax.numpy as jnp
+
+    from rangeformer_jax import losses, models
+    from rangeformer_jax.models import convert
+
+    tp = training_parity
+    lr_scale = tp.LR_SCALE if lr_scale is None else lr_scale
+    workdir = pathlib.Path(workdir)
+    (workdir / "a").mkdir(parents=True), (workdir / "b").mkdir()
+    run = lambda sub, perturb: run_trainer(network, workdir / sub, batches, lr_scale, arch,
+                                           perturb=perturb)  # fmt: skip
+    initial, records, trained = run("a", 0.0)
+    _, records_p, trained_p = run("b", tp.PERTURB)
+    config = recipe_config(network, lr_scale, arch)
+    model = models.build(config.model)
+    x = jnp.zeros((1, *batches[0]["range_image"].shape[1:]))
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), x))
+
+    def ours_layout(state_dict):
+        v, rep = convert.convert_classic(dict(state_dict), shapes, strict=True)
+        assert not rep.mismatched and not rep.unexpected and not rep.missing, rep
+        return {"batch_stats": {}, **v}  # (SqueezeSeg has no BatchNorm)
+
+    ours = tp.our_records(*tp.run_ours(config, ours_layout(initial), batches, model=model))
+    final = lambda rec, net: {**rec, **ours_layout(net.state_dict())}
+    out = tp.compared(ours, final(records, trained), final(records_p, trained_p))
+    out["class_weights"] = {
+        "ours": losses.resolve_class_weights(config.loss.class_weights, K),
+        "trainer": records["class_weights"],
+    }
     return out
 
 

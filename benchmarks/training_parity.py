@@ -461,7 +461,10 @@ def differences(got: dict, want: dict) -> dict:
 
 def worst(diff: dict) -> dict:
     """The largest value of each entry of `differences`."""
-    return {k: float(max(v.values()) if isinstance(v, dict) else v.max()) for k, v in diff.items()}
+    return {
+        k: float(max(v.values(), default=0.0) if isinstance(v, dict) else v.max())
+        for k, v in diff.items()
+    }
 
 
 def peer_training_parity(network, scheduler, act, batches, workdir) -> dict:

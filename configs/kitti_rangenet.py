@@ -16,16 +16,18 @@ normalised with the arch configs' sensor statistics (`data.normalization = "rang
 no augmentation (their parser only projects), weighted cross-entropy on the log of the
 softmax clamped at 1e-8 (``NLLLoss(log(output.clamp(min=1e-8)))``, `loss.ce_prob_min`)
 with class weights 1 / (content_c + epsilon_w), epsilon_w = 0.001, the ignore class 0
-(`loss.class_weights = "semantic_kitti"`: from our label table's frequencies, which
-round their semantic-kitti.yaml content to 3-4 digits, so the weights differ from
-their trainer's by up to 7e-4 of the largest), no other loss term; SGD with momentum 0.9 and
+(`loss.class_weights = "semantic_kitti:content"`: semantic-kitti.yaml's content per raw
+id summed per class in float32, as their trainer computes it, equal to its weights bit
+for bit; the label table's rounded frequencies would differ by up to 7e-4 of the
+largest), no other loss term; SGD with momentum 0.9 and
 weight decay 1e-4 on every parameter (`optim.decay_on = "all"`), their warmupLR stepped per
 batch (`schedule.name = "warmup_decay"`: a linear ramp over wup_epochs, then lr_decay per
 epoch), 150 epochs; lr, batch size and lr_decay per arch config (darknet21: 0.01, 2,
 0.995; darknet53: 0.005, 8, 0.99; squeezeseg: 0.01, 36, 0.995; squeezesegV2: 0.002, 8,
 0.99). BatchNorm
-momentum bn_d (0.01) and the dropouts are the arch configs'. Not checked against their
-trainer step for step here.
+momentum bn_d (0.01) and the dropouts are the arch configs'. Checked against their
+trainer.py step for step (benchmarks/classics_parity.py, tests/test_training_parity.py):
+10 steps on real-scan crops, SqueezeSeg, learning rates x 1/1000, dropout 0.
 """
 
 from configs import default, kitti, released
@@ -61,7 +63,7 @@ def bonnetal_recipe(c, lr, batch, wup_epochs, lr_decay, sample=False, pretrained
     loss.head_weights = (1.0,)
     loss.aux_terms = ("ce",)
     loss.ce_prob_min = 1e-8
-    loss.class_weights = "semantic_kitti"
+    loss.class_weights = "semantic_kitti:content"
     if sample:
         kitti.sample_run(c)
         c.data.width = 512

@@ -323,11 +323,19 @@ def _resolve_config(loss_config: Mapping[str, Any] | None) -> dict[str, Any]:
 
 
 def resolve_class_weights(spec: Any, num_classes: int) -> np.ndarray | None:
-    """Class-weight spec (None, dataset name or sequence) -> [num_classes] float32 or None."""
+    """Class-weight spec (None, dataset name, "NAME:content" or sequence) -> [num_classes]
+    float32 or None. A dataset name gives 1/(f_c + 0.001) from its label table's
+    frequencies; "NAME:content" the same formula from its label config's full-precision
+    raw-id content, as RangeNet++'s and SalsaNext's trainers compute it
+    (``LabelSet.content_weights``)."""
     if spec is None:
         return None
     if isinstance(spec, str):
-        w = datasets.get(spec).label_set.class_weights()
+        name, _, source = spec.partition(":")
+        if source not in ("", "content"):
+            raise ValueError(f"loss_config.class_weights={spec!r}: NAME or NAME:content")
+        label_set = datasets.get(name).label_set
+        w = label_set.content_weights() if source else label_set.class_weights()
     else:
         w = np.asarray(spec, np.float32)
     if w.shape != (num_classes,):

@@ -82,16 +82,19 @@ def _rel(a, b) -> float:
 
 # Computed in float64 on our side too: float32's rounding alone exceeds the bound there.
 F64 = {"salsanext"}
+# DarkNet21 is DarkNet53 with fewer blocks of the same layers: the smallest crop its output
+# stride takes (width 32; 2 x 8 x 32), its compile the cost.
+SMALLER = {"darknet21": (slice(None), slice(4, 12), slice(48, 80))}
 
 
 @pytest.mark.parity
-@pytest.mark.parametrize("name", [n for n in CASES if n != "darknet21"])
+@pytest.mark.parametrize("name", list(CASES))
 def test_parity_with_original(harness, crops, name):
     """Eval then train mode (batch statistics; the running statistics they leave) on the
-    same variables. DarkNet21 is DarkNet53 with fewer blocks of the same layers: its
-    parameter count is pinned (test_param_counts_pinned), its forward not run twice."""
+    same variables."""
     import torch
 
+    crops = crops[SMALLER.get(name, slice(None))]
     net = harness.original(name, crops).double()
     assert sum(p.numel() for p in net.parameters()) - 5 * name.endswith("crf") == PARAMS[name]
     args = [a.double() if a.is_floating_point() else a for a in harness.their_args(name, crops)]
@@ -118,7 +121,7 @@ def test_parity_with_original(harness, crops, name):
             else:
                 out = jax.jit(model.apply)(variables, x)
             got = np.asarray(jax.nn.softmax(out["logits"], -1), np.float64)
-            assert got.shape == want.shape == (2, 16, 128, K)
+            assert got.shape == want.shape == (*crops.shape[:3], K)
             worst[f"probs train={train}"] = float(np.abs(got - want).max())
     print(name, {k: f"{v:.1e}" for k, v in worst.items()})
     assert max(worst.values()) <= 1e-5, worst
@@ -312,3 +315,25 @@ def test_recipe_configs_valid(name, arg):
     assert c.loss.ce_prob_min == 1e-8 and c.data.normalization == "rangenet"
     assert c.loss.lovasz_weight == (1.0 if name == "kitti_salsanext" else 0.0)
     models.build(c.model)
+
+
+def test_recipe_numbers_are_their_arch_configs(harness):
+    """configs/kitti_rangenet.py's learning rate, batch, warm-up, decay, momentum, weight
+    decay and epochs per network are its lidar-bonnetal arch config's train section, whose
+    loss and class-weight epsilon the recipe's loss is (the trainer runs them:
+    tests/test_training_parity.py)."""
+    from configs import kitti_rangenet
+    from rangeformer_jax import losses
+
+    for name in kitti_rangenet.RECIPES:
+        t = harness.arch_config(name)["train"]
+        c = kitti_rangenet.get_config(name)
+        o, s = c.optim, c.schedule
+        ours = (o.learning_rate, o.batch_size, s.warmup_epochs, s.lr_decay, o.momentum,
+                o.weight_decay, c.train.num_epochs)  # fmt: skip
+        keys = ("lr", "batch_size", "wup_epochs", "lr_decay", "momentum", "w_decay", "max_epochs")
+        assert ours == tuple(t[k] for k in keys), name
+        assert t["loss"] == "xentropy" and t["epsilon_w"] == 0.001
+        assert c.loss.class_weights == "semantic_kitti:content"
+    with pytest.raises(ValueError, match="NAME or NAME:content"):
+        losses.resolve_class_weights("semantic_kitti:frequencies", K)

@@ -4,7 +4,8 @@ CENet's own ``trainer.py`` (with its network, losses and schedulers, loaded unmo
 ``../shared/reference/peers/cenet``) against our jitted train step for 10 steps of CENet
 (Hardswish, cosine warm restarts) and FIDNet (LeakyReLU, warm-up then decay) on crops of
 the shared real scans: how the two are run and compared is ``benchmarks/training_parity.py``
-(whose table BENCHMARKS.md shows); the bounds are asserted here.
+(whose table BENCHMARKS.md shows); the bounds are asserted here. The same for the classics'
+recipes against lidar-bonnetal's and SalsaNext's trainers (``benchmarks/classics_parity.py``).
 """
 
 from __future__ import annotations
@@ -42,6 +43,38 @@ def test_the_trainer_step_for_step(parity, network, batches, tmp_path):
     # the bounds mean something: the trainer's own spread stays far below a step's change
     assert r["noise"]["loss"].max() < 1e-2
     assert np.isfinite(r["step_s"]["ours"]) and r["step_s"]["trainer"] > 0
+
+
+@pytest.fixture(scope="module")
+def classics(parity):
+    from benchmarks import classics_parity
+
+    for tree in classics_parity.TREES.values():
+        if not tree.is_dir():
+            pytest.skip(f"reference tree {tree} not found (../shared/reference/peers absent)")
+    return classics_parity
+
+
+@pytest.mark.slow  # their trainer twice and ours, 10 steps of SqueezeSeg / SalsaNext
+@pytest.mark.parametrize("recipe", ["rangenet", "salsanext"])
+def test_classic_recipe_against_its_trainer(parity, classics, recipe, batches, tmp_path):
+    """configs/kitti_rangenet.py against lidar-bonnetal's trainer.py (one trainer for all
+    four arch configs; run on SqueezeSeg, the cheapest network) and kitti_salsanext.py
+    against SalsaNext's (with its Lovász term and BatchNorms), both unmodified: class
+    weights equal bit for bit (computed from semantic-kitti.yaml's content, which the
+    trainer reads from the reference tree and we from the package), then the CENet
+    trainer's bounds: each step's loss and terms within 1e-4 or 10x the trainer's own
+    spread, the learning rate (warm-up then decay) within 1e-5, parameters and BatchNorm
+    statistics within 1e-3 or 10x that spread, the first two steps within 1e-5."""
+    r = classics.recipe_training_parity(recipe, batches, tmp_path)
+    print(recipe, "ours", parity.worst(r["ours"]), "trainer", parity.worst(r["noise"]))
+    np.testing.assert_array_equal(r["class_weights"]["ours"], r["class_weights"]["trainer"])
+    parity.assert_within(r["ours"], r["noise"])
+    print("first two steps", r["ours"]["loss"][:2])
+    assert r["noise"]["loss"].max() < 1e-2
+    terms = {"ce", "lovasz"} if recipe == "salsanext" else {"ce"}
+    assert terms <= set(r["ours"]) and "boundary" not in r["ours"]
+    assert bool(r["ours"]["batch_stats"]) == (recipe == "salsanext")
 
 
 @pytest.mark.slow  # HF's SegFormer twice and ours, 10 steps of the test variant

@@ -27,6 +27,9 @@ class LabelSet:
       frequencies: train id -> fraction of points (index 0 = unlabelled).
       thing_ids: train ids of the panoptic "thing" classes.
       min_points: minimum segment size for panoptic FP/FN.
+      content: (raw id, fraction of points) in the order of the dataset's label config
+        (SemanticKITTI: semantic-kitti.yaml's ``content``), full precision; None if the
+        dataset publishes none.
     """
 
     name: str
@@ -37,6 +40,7 @@ class LabelSet:
     frequencies: tuple[float, ...]
     thing_ids: tuple[int, ...]
     min_points: int
+    content: tuple[tuple[int, float], ...] | None = None
 
     @property
     def num_classes(self) -> int:
@@ -70,6 +74,21 @@ class LabelSet:
         w = 1.0 / (np.asarray(self.frequencies, np.float64) + eps)
         w[IGNORE_ID] = 0.0
         return w.astype(np.float32)
+
+    def content_weights(self, eps: float = 0.001) -> np.ndarray:
+        """1/(content_c + eps) from the raw-id ``content``, ignore class 0, computed as
+        RangeNet++'s and SalsaNext's trainers compute theirs (a float32 vector summed in
+        the label config's order, then ``1 / (content + epsilon_w)`` in float32), so the
+        result equals their ``loss_w`` bit for bit."""
+        if self.content is None:
+            raise ValueError(f"{self.name}: the label set has no content frequencies")
+        c = np.zeros(self.num_classes, np.float32)
+        for raw, fraction in self.content:
+            t = self.learning_map[raw]
+            c[t] = np.float32(c[t] + np.float32(fraction))
+        w = np.float32(1.0) / (c + np.float32(eps))
+        w[IGNORE_ID] = 0.0
+        return w
 
     def color_lut(self) -> np.ndarray:
         """[C, 3] uint8 RGB colours by train id."""
@@ -234,6 +253,44 @@ SEMANTIC_KITTI = LabelSet(
     ),
     thing_ids=(1, 2, 3, 4, 5, 6, 7, 8),
     min_points=50,
+    # semantic-kitti.yaml's content (the SemanticKITTI API's label config): raw id ->
+    # fraction of the training points, in its order; `frequencies` above round its sums
+    content=(
+        (0, 0.018889854628292943),
+        (1, 0.0002937197336781505),
+        (10, 0.040818519255974316),
+        (11, 0.00016609538710764618),
+        (13, 2.7879693665067774e-05),
+        (15, 0.00039838616015114444),
+        (16, 0.0),
+        (18, 0.0020633612104619787),
+        (20, 0.0016218197275284021),
+        (30, 0.00017698551338515307),
+        (31, 1.1065903904919655e-08),
+        (32, 5.532951952459828e-09),
+        (40, 0.1987493871255525),
+        (44, 0.014717169549888214),
+        (48, 0.14392298360372),
+        (49, 0.0039048553037472045),
+        (50, 0.1326861944777486),
+        (51, 0.0723592229456223),
+        (52, 0.002395131480328884),
+        (60, 4.7084144280367186e-05),
+        (70, 0.26681502148037506),
+        (71, 0.006035012012626033),
+        (72, 0.07814222006271769),
+        (80, 0.002855498193863172),
+        (81, 0.0006155958086189918),
+        (99, 0.009923127583046915),
+        (252, 0.001789309418528068),
+        (253, 0.00012709999297008662),
+        (254, 0.00016059776092534436),
+        (255, 3.745553104802113e-05),
+        (256, 0.0),
+        (257, 0.00011351574470342043),
+        (258, 0.00010157861367183268),
+        (259, 4.3840131989471124e-05),
+    ),
 )
 
 # Raw SemanticKITTI ids by name, used by the synthetic scene generator.
