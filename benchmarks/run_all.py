@@ -268,7 +268,14 @@ BENCHES = (
         "biases, the head's linear biases before its BatchNorm) left out. Where no original "
         "exists (REM, dice and boundary on five heads, panoptic losses), "
         "tests/test_training_parity.py checks the whole loss's gradient against float64 "
-        "central differences. It cannot show full-length training or its final mIoU.",
+        "central differences. The classics' recipes the same way: configs/kitti_rangenet.py "
+        "against lidar-bonnetal's trainer.py (one trainer for its four arch configs, run on "
+        "SqueezeSeg, which has no BatchNorm) and configs/kitti_salsanext.py against "
+        "SalsaNext's (weighted CE + Lovász, its BatchNorms), unmodified, loaded from "
+        "../shared/reference/peers (benchmarks/classics_parity.py), with dropout 0 on both "
+        "sides, learning rates x 1/1000, warmupLR over 3-step epochs; their class weights, "
+        "computed from semantic-kitti.yaml's content by the trainer and by us, compared "
+        "bit for bit. It cannot show full-length training or its final mIoU.",
         "Paper Table 1 (full training): CENet w/ STR 65.8, FIDNet w/ STR 60.1 test mIoU.",
         backend="cpu",
     ),

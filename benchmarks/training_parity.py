@@ -676,13 +676,19 @@ def segformer_training_parity(batches) -> dict:
 NETWORKS = {"cenet": ("consine", "Hardswish"), "fidnet": ("decay", "LeakyReLU")}
 # RangeFormer's encoder + semantic head against Hugging Face's SegFormer, by our recipe
 SEGFORMER = "rangeformer"
+# configs/kitti_rangenet.py and kitti_salsanext.py against lidar-bonnetal's and SalsaNext's
+# trainers (benchmarks/classics_parity.py): name -> row label
+CLASSIC_RECIPES = {
+    "rangenet": "rangenet:squeezeseg vs lidar-bonnetal's trainer",
+    "salsanext": "salsanext vs SalsaNext's trainer (+ Lovász)",
+}
 
 
 def main(argv=None) -> int:
     import tempfile
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--networks", default=",".join([*NETWORKS, SEGFORMER]))
+    p.add_argument("--networks", default=",".join([*NETWORKS, SEGFORMER, *CLASSIC_RECIPES]))
     p.add_argument("--json", default="", help="also write the results here")
     a = p.parse_args(argv)
     root = common.kitti_root()
@@ -695,11 +701,22 @@ def main(argv=None) -> int:
         "| trainer itself (loss, param) | ours ms/step | trainer ms/step |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
-    rows = {}
+    rows, notes = {}, []
     for net in a.networks.split(","):
         if net == SEGFORMER:
             r, scheduler = segformer_training_parity(batches), "onecycle"
             label = "rangeformer:test vs HF SegFormer (AdamW)"
+        elif net in CLASSIC_RECIPES:
+            try:
+                from benchmarks import classics_parity
+            except ModuleNotFoundError:
+                import classics_parity
+            scheduler, label = "warmupLR", CLASSIC_RECIPES[net]
+            with tempfile.TemporaryDirectory() as tmp:
+                r = classics_parity.recipe_training_parity(net, batches, tmp)
+            w = r["class_weights"]
+            same = "equal" if np.array_equal(w["ours"], w["trainer"]) else "DIFFER"
+            notes.append(f"{net}: class weights {same} to the trainer's (float32, bit for bit)")
         else:
             scheduler, act = NETWORKS[net]
             label = f"{net} ({act})"
@@ -707,14 +724,17 @@ def main(argv=None) -> int:
                 r = peer_training_parity(net, scheduler, act, batches, pathlib.Path(tmp))
         w, n = worst(r["ours"]), worst(r["noise"])
         term = max(w[k] for k in ("ce", "lovasz", "boundary") if k in w)
+        bn = f"{w['batch_stats']:.1e}" if r["ours"]["batch_stats"] else "no BatchNorm"
         print(
             f"| {label} | {scheduler} | {w['loss']:.1e} | {term:.1e} | "
-            f"{w['params']:.1e} | {w['batch_stats']:.1e} | {n['loss']:.1e}, "
+            f"{w['params']:.1e} | {bn} | {n['loss']:.1e}, "
             f"{n['params']:.1e} | {1e3 * r['step_s']['ours']:.0f} | "
             f"{1e3 * r['step_s']['trainer']:.0f} |",
             flush=True,
         )
         rows[net] = {"ours": w, "noise": n, "step_s": r["step_s"]}
+    if notes:
+        print("\n" + "\n".join(notes))
     if a.json:
         pathlib.Path(a.json).write_text(json.dumps(rows, indent=2))
     return 0

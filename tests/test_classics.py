@@ -225,14 +225,26 @@ def test_released_model_labels_as_their_user_py(harness, kitti_root, tmp_path, n
     info = json.loads((tmp_path / "workdir" / "released.json").read_text())
     assert info["network"] == CASES[name][0].__name__.rsplit(".", 1)[-1]
     assert "mismatched 0, unexpected 0, missing 0" in info["conversion"][1]
-    if tree == "salsanext":
+    if tree == "salsanext":  # eval and the Predictor: once is enough
         assert info["epoch"] == 7 and info["info"]["best_val_iou"] == 0.125
-        from rangeformer_jax import inference
+        from rangeformer_jax import checkpoint, commands, evaluation, inference
         from rangeformer_jax.data import labels
 
+        # --mode=eval's scores (evaluation.evaluate_workdir's steps, with one Predictor of
+        # the workdir alone for them and the per-point check: one compile) are those of the
+        # labels --mode=predict wrote, and of theirs scored alike
+        workdir = tmp_path / "workdir"
+        cfg = commands.resolve_config(checkpoint.load_config(workdir), workdir)
+        predictor = inference.Predictor.from_workdir(workdir, config=cfg)
+        result = evaluation.evaluate(predictor, cfg.data, "val", -1)
+        assert result["num_scans"] == 3
+        miou = result["point_miou"]
+        assert miou == pytest.approx(released_parity.peer_miou(ours, kitti_root), abs=1e-12)
+        assert miou == pytest.approx(released_parity.peer_miou(theirs, kitti_root), abs=1e-4)
+        assert miou > 0
         points = np.fromfile(kitti_root / "sequences" / "00" / "velodyne" / "000001.bin",
                              np.float32)  # fmt: skip
-        got = inference.Predictor.from_workdir(tmp_path / "workdir")(points.reshape(-1, 4))
+        got = predictor(points.reshape(-1, 4))
         np.testing.assert_array_equal(got, labels.SEMANTIC_KITTI.lut()[ours["000001"]])
 
 

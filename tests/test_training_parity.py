@@ -65,12 +65,15 @@ def test_classic_recipe_against_its_trainer(parity, classics, recipe, batches, t
     trainer reads from the reference tree and we from the package), then the CENet
     trainer's bounds: each step's loss and terms within 1e-4 or 10x the trainer's own
     spread, the learning rate (warm-up then decay) within 1e-5, parameters and BatchNorm
-    statistics within 1e-3 or 10x that spread, the first two steps within 1e-5."""
+    statistics within 1e-3 or 10x that spread."""
     r = classics.recipe_training_parity(recipe, batches, tmp_path)
     print(recipe, "ours", parity.worst(r["ours"]), "trainer", parity.worst(r["noise"]))
     np.testing.assert_array_equal(r["class_weights"]["ours"], r["class_weights"]["trainer"])
     parity.assert_within(r["ours"], r["noise"])
-    print("first two steps", r["ours"]["loss"][:2])
+    # the first two steps, before divergence builds up, within 5e-5: under the tests'
+    # unoptimised XLA (conftest) our float32 sum of the crops' weighted CE rounds to 1.5e-5
+    # (the probabilities agree to 7e-8; 7e-7 with XLA's optimisations, as benchmarks run)
+    assert r["ours"]["loss"][:2].max() <= 5e-5, r["ours"]["loss"]
     assert r["noise"]["loss"].max() < 1e-2
     terms = {"ce", "lovasz"} if recipe == "salsanext" else {"ce"}
     assert terms <= set(r["ours"]) and "boundary" not in r["ours"]
