@@ -548,11 +548,13 @@ def run_trainer(network, workdir, batches, lr_scale, arch=BONNETAL_ARCH, seed=0,
             evaluator=sys.modules["tasks.semantic.modules.ioueval"].iouEval(K, "cpu", [0]),
             scheduler=trainer.scheduler, color_fn=None, report=tp.STEPS, show_scans=False,
         )  # fmt: skip
-    # its own per-batch timer (lidar-bonnetal's train_epoch makes it first)
-    timer = trainer.batch_time_t if network == "salsanext" else tp._Meter.made[0]
+    # its own loss meter and per-batch timer (the meters its train_epoch makes, in order)
+    if network == "salsanext":
+        losses, timer = tp._Meter.made[0], trainer.batch_time_t
+    else:
+        timer, _, losses = tp._Meter.made[:3]
     records = {
-        "loss": np.asarray(ce.values) + (
-            np.asarray(trainer.ls.values) if network == "salsanext" else 0.0),
+        "loss": np.asarray(losses.history),
         "ce": np.asarray(ce.values)[:, None],
         "lr": np.asarray(lrs),
         "class_weights": trainer.loss_w.numpy(),
