@@ -18,6 +18,10 @@ rows 16-47 (the band around the horizon) and 256 columns ahead of the car. Their
 networks are built from their arch configs with random weights, then BatchNorm
 calibrated on those inputs (:func:`calibrate_batchnorm`) so that eval-mode BatchNorm is not
 the identity.
+
+Their trainers (:func:`recipe_training_parity`, run by benchmarks/training_parity.py):
+lidar-bonnetal's and SalsaNext's ``trainer.py`` against our train step with
+configs/kitti_rangenet.py / kitti_salsanext.py, as training_parity runs CENet's.
 """
 
 from __future__ import annotations
