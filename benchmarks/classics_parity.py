@@ -529,13 +529,7 @@ def run_trainer(network, workdir, batches, lr_scale, arch=BONNETAL_ARCH, seed=0,
         ce = tp._Recorder(trainer.criterion)
         if network == "salsanext":
             trainer.ls = tp._Recorder(trainer.ls)
-        lrs, step = [], trainer.optimizer.step
-
-        def recording_step(*args, **kwargs):
-            lrs.append(trainer.optimizer.param_groups[0]["lr"])
-            return step(*args, **kwargs)
-
-        trainer.optimizer.step = recording_step
+        lrs = tp.record_lrs(trainer.optimizer)
         loader = [
             (
                 torch.from_numpy(np.ascontiguousarray(b["peer_input"])),

@@ -120,6 +120,19 @@ class _Meter:
         self.avg = self.sum / self.count
 
 
+def record_lrs(optimizer) -> list[float]:
+    """The list that `optimizer.step` now appends its first group's learning rate to, at
+    each call (the lr each update used)."""
+    lrs, step = [], optimizer.step
+
+    def recording_step(*args, **kwargs):
+        lrs.append(optimizer.param_groups[0]["lr"])
+        return step(*args, **kwargs)
+
+    optimizer.step = recording_step
+    return lrs
+
+
 class _Recorder:
     """A loss module of the trainer, recording each value it returns."""
 
@@ -271,14 +284,7 @@ def _train(trainer, batches, seed, perturb):
     ce, trainer.ls, trainer.bd = (
         _Recorder(trainer.criterion), _Recorder(trainer.ls), _Recorder(trainer.bd),
     )  # fmt: skip
-    lrs = []
-    step = trainer.optimizer.step
-
-    def recording_step(*args, **kwargs):
-        lrs.append(trainer.optimizer.param_groups[0]["lr"])
-        return step(*args, **kwargs)
-
-    trainer.optimizer.step = recording_step
+    lrs = record_lrs(trainer.optimizer)
     loader = [
         (
             torch.from_numpy(np.ascontiguousarray(b["peer_input"])),
