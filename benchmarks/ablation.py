@@ -44,15 +44,7 @@ def run_config(network: str, range_aug: bool, steps: int, root: pathlib.Path | N
         c.loss.head_weights = (1.0, 1.0, 1.0, 1.0)  # main + 3 auxiliary heads
     if not range_aug:
         c.data.range_aug_probs = (0.0, 0.0, 0.0, 0.0)
-    c.train.num_steps = steps
-    c.train.log_every = max(steps // 4, 1)
-    c.train.progress_bar = False
-    c.train.tensorboard = False
-    c.ckpt.every_steps = steps
-    c.mesh.data = 1
-    if root is not None:
-        c.data.root = str(root)
-    return c
+    return common.short_run(c, steps, root)
 
 
 def train_and_score(network: str, range_aug: bool, steps: int, root, work: pathlib.Path):

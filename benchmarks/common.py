@@ -46,6 +46,21 @@ def kitti_root() -> pathlib.Path:
     return shared_data_root() / "semantickitti"
 
 
+def short_run(c, steps: int, root: pathlib.Path | None = None):
+    """`c` set up as the benchmarks' training runs are: `steps` steps with the loss logged
+    four times, one checkpoint at the end, no progress bar or TensorBoard, one device,
+    the data under `root` when given (else the config's own). Returns `c`."""
+    c.train.num_steps = steps
+    c.train.log_every = max(steps // 4, 1)
+    c.train.progress_bar = False
+    c.train.tensorboard = False
+    c.ckpt.every_steps = steps
+    c.mesh.data = 1
+    if root is not None:
+        c.data.root = str(root)
+    return c
+
+
 def shown(path: str | os.PathLike) -> str:
     """`path` as a script prints it into a record: relative to the repository when inside
     it, so that BENCHMARKS.md holds no machine-specific absolute paths."""

@@ -31,9 +31,9 @@ import time
 import numpy as np
 
 try:  # puts the repository on sys.path (benchmarks/common.py)
-    from benchmarks import common  # noqa: F401
+    from benchmarks import common
 except ModuleNotFoundError:  # run as `python benchmarks/robustness.py`
-    import common  # noqa: F401
+    import common
 
 VARIANTS = ("none", "rangeaug", "+corrupt")
 
@@ -49,16 +49,8 @@ def run_config(variant: str, seed: int, steps: int, root: pathlib.Path | None):
         c.data.corruptions = corruptions.AUGMENTATIONS
         c.data.corruption_prob = 0.5
     c.train.seed = seed
-    c.train.num_steps = steps
-    c.train.log_every = max(steps // 4, 1)
-    c.train.progress_bar = False
-    c.train.tensorboard = False
-    c.ckpt.every_steps = steps
     c.eval.every_steps = 0
-    c.mesh.data = 1
-    if root is not None:
-        c.data.root = str(root)
-    return c
+    return common.short_run(c, steps, root)
 
 
 def train_and_score(variant, seed, steps, root, work: pathlib.Path):
