@@ -107,19 +107,25 @@ def _no_processes(*a, **k):
     raise AssertionError("a reference script started a process: the serial pool was bypassed")
 
 
-def _run_script(monkeypatch, script: pathlib.Path, argv: list[str]):
-    """Their script's __main__ in this process: its pool maps serially, a real process is
-    refused, and a run past SCRIPT_TIMEOUT_S ends the worker with every thread's
-    traceback instead of stalling the suite."""
-    monkeypatch.setattr(multiprocessing, "Pool", _SerialPool)
+@contextlib.contextmanager
+def _bounded(monkeypatch):
+    """Reference code run in this process: a real process is refused, and a run past
+    SCRIPT_TIMEOUT_S ends the worker with every thread's traceback instead of stalling
+    the suite."""
     monkeypatch.setattr(multiprocessing.Process, "start", _no_processes)
-    monkeypatch.setattr(sys, "argv", [script.name, "--n_cpus", "1", *argv])
     faulthandler.dump_traceback_later(SCRIPT_TIMEOUT_S, exit=True)
     try:
-        with _in_dir(script.parent):
-            runpy.run_path(str(script), run_name="__main__")
+        yield
     finally:
         faulthandler.cancel_dump_traceback_later()
+
+
+def _run_script(monkeypatch, script: pathlib.Path, argv: list[str]):
+    """Their script's __main__ in this process (`_bounded`), its pool mapping serially."""
+    monkeypatch.setattr(multiprocessing, "Pool", _SerialPool)
+    monkeypatch.setattr(sys, "argv", [script.name, "--n_cpus", "1", *argv])
+    with _bounded(monkeypatch), _in_dir(script.parent):
+        runpy.run_path(str(script), run_name="__main__")
 
 
 def _kitti_copy(tmp_path, points, raw_label):
@@ -490,17 +496,12 @@ def test_snow_equals_robo3d_given_the_same_flakes(
     # As its __main__ reads them: SemanticKITTI uint32 & 0xFFFF, nuScenes lidarseg uint8.
     label = raw.astype(np.uint32) & 0xFFFF if sensor == C.KITTI else raw.astype(np.uint8)
     ref.random.seed(SCRIPT_SEED)
-    monkeypatch.setattr(multiprocessing.Process, "start", _no_processes)
-    faulthandler.dump_traceback_later(SCRIPT_TIMEOUT_S, exit=True)
-    try:
-        with _in_dir(cwd):
-            stats, ref_pts, ref_lab = ref.augment(
-                points.copy(), label.reshape(-1, 1),
-                particle_file_prefix=prefix, beam_divergence=snow_lib.BEAM_DIVERGENCE_DEG,
-                shuffle=True, show_progressbar=False, noise_floor=snow_lib.NOISE_FLOOR,
-            )  # fmt: skip
-    finally:
-        faulthandler.cancel_dump_traceback_later()
+    with _bounded(monkeypatch), _in_dir(cwd):
+        stats, ref_pts, ref_lab = ref.augment(
+            points.copy(), label.reshape(-1, 1),
+            particle_file_prefix=prefix, beam_divergence=snow_lib.BEAM_DIVERGENCE_DEG,
+            shuffle=True, show_progressbar=False, noise_floor=snow_lib.NOISE_FLOOR,
+        )  # fmt: skip
     order = list(range(snow_lib.NUM_LASERS))
     random.Random(SCRIPT_SEED).shuffle(order)
     flakes = {c: np.load(npy / f"{prefix}_{order[c] + 1}.npy") for c in order}
