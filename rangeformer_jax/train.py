@@ -93,11 +93,15 @@ class TrainState(flax.struct.PyTreeNode):
 def init_state(model, tx, rng, shape) -> TrainState:
     params_rng, dropout_rng, state_rng = jax.random.split(rng, 3)
     variables = models.init_variables(model, params_rng, dropout_rng, shape)
+    # Jitted called eagerly too (op by op it dispatches one op per leaf); compiler options
+    # are for a top-level program only, not inside another's trace.
+    top_level = not isinstance(rng, jax.core.Tracer)
+    opt_init = jax.jit(tx.init, compiler_options=RUN_ONCE_OPTIONS if top_level else None)
     return TrainState(
         step=jnp.zeros((), jnp.int32),
         params=variables["params"],
         batch_stats=variables["batch_stats"],
-        opt_state=tx.init(variables["params"]),
+        opt_state=opt_init(variables["params"]),
         rng=state_rng,
     )
 
@@ -108,19 +112,8 @@ def create_train_state(config, model, tx, mesh: Mesh) -> tuple[TrainState, Any]:
     Its parts are computed on one device by programs that depend on the model (and the
     optimizer) alone, then placed on the mesh: runs on other meshes, process counts or
     batch sizes share their compiles (the init program is the larger one to compile)."""
-    shape = models.input_shape(config.data)
     rng = jax.random.PRNGKey(config.train.seed)
-    params_rng, dropout_rng, state_rng = jax.random.split(rng, 3)
-    variables = models.init_variables(model, params_rng, dropout_rng, shape)
-    opt_init = jax.jit(tx.init, compiler_options=RUN_ONCE_OPTIONS)
-    state = TrainState(
-        step=np.zeros((), np.int32),
-        params=variables["params"],
-        batch_stats=variables["batch_stats"],
-        opt_state=opt_init(variables["params"]),
-        rng=state_rng,
-    )
-    host = jax.device_get(state)
+    host = jax.device_get(init_state(model, tx, rng, models.input_shape(config.data)))
     shardings = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec()), host)
     # Every process holds the same values: each builds its devices' copies from them.
     place = lambda x, s: jax.make_array_from_callback(np.shape(x), s, lambda i: x[i])  # noqa: E731
