@@ -58,6 +58,10 @@ class _NoMetricsWarningFilter(logging.Filter):
 _NO_METRICS_FILTER = _NoMetricsWarningFilter()
 
 
+# What a train state holds besides jax arrays (orbax's default handlers for them).
+_SAVED_TYPES = (int, float, bytes, np.number, np.ndarray, str)
+
+
 def _state_handler() -> ocp.PyTreeCheckpointHandler:
     """The train state's handler: orbax's own, except that each array is written whole by
     one replica. The state is replicated on every device; orbax's replica-parallel save
@@ -72,10 +76,6 @@ def _state_handler() -> ocp.PyTreeCheckpointHandler:
         (jax.Array, array_handler),
     )
     return ocp.PyTreeCheckpointHandler(type_handler_registry=registry)
-
-
-# What a train state holds besides jax arrays (orbax's default handlers for them).
-_SAVED_TYPES = (int, float, bytes, np.number, np.ndarray, str)
 
 
 class Checkpoints:

@@ -93,10 +93,8 @@ class TrainState(flax.struct.PyTreeNode):
 def init_state(model, tx, rng, shape) -> TrainState:
     params_rng, dropout_rng, state_rng = jax.random.split(rng, 3)
     variables = models.init_variables(model, params_rng, dropout_rng, shape)
-    # Jitted called eagerly too (op by op it dispatches one op per leaf); compiler options
-    # are for a top-level program only, not inside another's trace.
-    top_level = not isinstance(rng, jax.core.Tracer)
-    opt_init = jax.jit(tx.init, compiler_options=RUN_ONCE_OPTIONS if top_level else None)
+    # Jitted when called eagerly too: op by op it dispatches one op per leaf.
+    opt_init = jax.jit(tx.init, compiler_options=models.run_once_options(rng))
     return TrainState(
         step=jnp.zeros((), jnp.int32),
         params=variables["params"],

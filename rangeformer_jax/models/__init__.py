@@ -117,11 +117,16 @@ def input_shape(data_config, batch: int = 1) -> tuple[int, int, int, int]:
 def init_variables(model, params_rng: jax.Array, dropout_rng: jax.Array, shape) -> dict:
     """{"params", "batch_stats"} of `model` for inputs of `shape` (traceable, so that
     `jax.eval_shape` gives their structure without computing them)."""
-    # (compiler options are for a top-level program only: not inside another's trace)
-    top_level = not isinstance(params_rng, jax.core.Tracer)
-    return reused(_init_program, model, tuple(int(d) for d in shape), top_level)(
+    options = run_once_options(params_rng)
+    return reused(_init_program, model, tuple(int(d) for d in shape), options is not None)(
         params_rng, dropout_rng
     )
+
+
+def run_once_options(arg) -> dict | None:
+    """:data:`RUN_ONCE_OPTIONS` for a program called with `arg` at the top level; None
+    inside another's trace (compiler options are for a top-level program only)."""
+    return None if isinstance(arg, jax.core.Tracer) else RUN_ONCE_OPTIONS
 
 
 def _init_program(model, shape: tuple[int, ...], top_level: bool):
