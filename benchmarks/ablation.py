@@ -16,11 +16,8 @@ and draws docs/ablation.png (shown in BENCHMARKS.md).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import pathlib
 import tempfile
-import time
 
 try:
     from benchmarks import common
@@ -49,14 +46,11 @@ def run_config(network: str, range_aug: bool, steps: int, root: pathlib.Path | N
 
 def train_and_score(network: str, range_aug: bool, steps: int, root, work: pathlib.Path):
     """(mIoU without RangePost, mIoU with it, seconds): one training run, two evaluations."""
-    from rangeformer_jax import evaluation, inference, train
+    from rangeformer_jax import evaluation, inference
 
     workdir = work / f"{network}_{'aug' if range_aug else 'noaug'}"
     c = run_config(network, range_aug, steps, root)
-    t0 = time.perf_counter()
-    with contextlib.redirect_stdout(io.StringIO()):  # each run's own final table
-        train.train_and_evaluate(c, workdir)
-    seconds = time.perf_counter() - t0
+    seconds = common.train_quietly(c, workdir)
     scores = []
     for num_sub in (1, 3):
         pred = inference.Predictor.from_workdir(workdir, "latest", num_sub=num_sub, tta_votes=1)

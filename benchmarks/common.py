@@ -61,6 +61,20 @@ def short_run(c, steps: int, root: pathlib.Path | None = None):
     return c
 
 
+def train_quietly(c, workdir: pathlib.Path) -> float:
+    """Seconds of `train.train_and_evaluate(c, workdir)`, its own printout (the final
+    validation table) kept out of the benchmark's report."""
+    import contextlib
+    import io
+
+    from rangeformer_jax import train
+
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        train.train_and_evaluate(c, workdir)
+    return time.perf_counter() - t0
+
+
 def shown(path: str | os.PathLike) -> str:
     """`path` as a script prints it into a record: relative to the repository when inside
     it, so that BENCHMARKS.md holds no machine-specific absolute paths."""

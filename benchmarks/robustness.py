@@ -22,11 +22,8 @@ the seeds (the spread: one number per seed, shown too).
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import pathlib
 import tempfile
-import time
 
 import numpy as np
 
@@ -55,14 +52,11 @@ def run_config(variant: str, seed: int, steps: int, root: pathlib.Path | None):
 
 def train_and_score(variant, seed, steps, root, work: pathlib.Path):
     """(robustness result, training seconds) of one run."""
-    from rangeformer_jax import inference, robustness, train
+    from rangeformer_jax import inference, robustness
 
     workdir = work / f"{variant}_{seed}"
     c = run_config(variant, seed, steps, root)
-    t0 = time.perf_counter()
-    with contextlib.redirect_stdout(io.StringIO()):  # the run's own final table
-        train.train_and_evaluate(c, workdir)
-    seconds = time.perf_counter() - t0
+    seconds = common.train_quietly(c, workdir)
     pred = inference.Predictor.from_workdir(workdir, "latest")
     res = robustness.evaluate_robustness(pred, pred.config.data, "val", progress=False)
     return res, seconds
