@@ -231,46 +231,104 @@ def momentum_schedule(config, total_steps: int) -> optax.Schedule | None:
     return onecycle(total_steps, hi, lo, hi, s.pct_start)
 
 
-def _decay_mask(params):
-    # optim.decay_on = "weights": no weight decay on biases and norm scales (1-D leaves).
-    return jax.tree.map(lambda p: p.ndim > 1, params)
-
-
 def make_optimizer(
-    config, total_steps: int, steps_per_epoch: int | None = None
+    config, total_steps: int, steps_per_epoch: int | None = None, leafwise: bool = False
 ) -> optax.GradientTransformation:
     """AdamW (or SGD) with the schedule and global-norm clipping, as PyTorch's AdamW / SGD
-    + clip_grad_norm_ + the schedule (OneCycleLR with beta1 cycled by default). The same
-    object for equal settings, so that `make_train_step` can reuse its jitted step."""
+    + clip_grad_norm_ + the schedule (OneCycleLR with beta1 cycled by default), updating
+    flat vectors (`flat_update`; `leafwise`: optax's own update, leaf by leaf, the same
+    state). The same object for equal settings, so that `make_train_step` can reuse its
+    jitted step."""
     groups = {"optim": config.optim.to_dict(), "schedule": config.schedule.to_dict()}
     key = json.dumps(groups, sort_keys=True)
     n = None if steps_per_epoch is None else int(steps_per_epoch)
-    return models.reused(_optimizer, key, int(total_steps), n)
+    return models.reused(_optimizer, key, int(total_steps), n, bool(leafwise))
 
 
-def _optimizer(key: str, total_steps: int, steps_per_epoch: int | None):
+def _optimizer(key: str, total_steps: int, steps_per_epoch: int | None, leafwise: bool):
     config = ml_collections.ConfigDict(json.loads(key))
     o = config.optim
     sched = learning_rate_schedule(config, total_steps, steps_per_epoch)
-    mask = None if o.get("decay_on", "weights") == "all" else _decay_mask
-    if o.name == "adamw":
-        b1 = momentum_schedule(config, total_steps)
-        # mask is a function, not a hyperparameter: static, or inject_hyperparams would
-        # call it as a schedule (and silently drop the weight decay).
-        adamw = optax.inject_hyperparams(optax.adamw, static_args=("mask",))
-        opt = adamw(
-            learning_rate=sched, b1=o.b1 if b1 is None else b1, b2=o.b2,
-            weight_decay=o.weight_decay, mask=mask,
-        )  # fmt: skip
-    else:
-        # torch SGD's weight_decay is coupled (added to the gradient before momentum).
-        opt = optax.chain(
-            optax.add_decayed_weights(o.weight_decay, mask=mask),
-            optax.sgd(sched, momentum=o.momentum or None),
-        )
-    if o.grad_clip and o.grad_clip > 0:
-        opt = optax.chain(optax.clip_by_global_norm(o.grad_clip), opt)
-    return opt
+    b1 = momentum_schedule(config, total_steps) if o.name == "adamw" else None
+
+    def build(mask):
+        if o.name == "adamw":
+            # mask is a function, not a hyperparameter: static, or inject_hyperparams would
+            # call it as a schedule (and silently drop the weight decay).
+            adamw = optax.inject_hyperparams(optax.adamw, static_args=("mask",))
+            opt = adamw(
+                learning_rate=sched, b1=o.b1 if b1 is None else b1, b2=o.b2,
+                weight_decay=o.weight_decay, mask=mask,
+            )  # fmt: skip
+        else:
+            # torch SGD's weight_decay is coupled (added to the gradient before momentum).
+            opt = optax.chain(
+                optax.add_decayed_weights(o.weight_decay, mask=mask),
+                optax.sgd(sched, momentum=o.momentum or None),
+            )
+        if o.grad_clip and o.grad_clip > 0:
+            opt = optax.chain(optax.clip_by_global_norm(o.grad_clip), opt)
+        return opt
+
+    # optim.decay_on = "weights": no weight decay on biases and norm scales (1-D leaves).
+    decays = None if o.get("decay_on", "weights") == "all" else (lambda p: p.ndim > 1)
+    if leafwise:
+        return build(None if decays is None else (lambda params: jax.tree.map(decays, params)))
+    return flat_update(build, decays)
+
+
+def flat_update(build, decays=None) -> optax.GradientTransformation:
+    """`build(mask)`'s optimizer (mask: weight decay per leaf, optax's convention) with its
+    update computed on one flat vector per group of leaves (decayed or not, per dtype)
+    rather than leaf by leaf: the same arithmetic per element, but XLA compiles a few
+    elementwise kernels instead of a dozen per leaf (AdamW's update was half of a train
+    step's program). `decays(leaf) -> bool`, or None for decay on every leaf.
+
+    The state is `build`'s own on the parameter tree (its init, leaf by leaf), so
+    checkpoints keep their layout; the update flattens it, and flattens it back, on the
+    way. Reductions over all leaves (the global norm of clipping) add in another order:
+    equal up to float rounding."""
+    tree_tx = build(None if decays is None else (lambda params: jax.tree.map(decays, params)))
+
+    def update(updates, state, params=None):
+        leaves, treedef = jax.tree.flatten(updates)
+        if treedef.num_leaves < 2 or params is None:
+            return tree_tx.update(updates, state, params)
+        decay = [True] * len(leaves) if decays is None else [bool(decays(x)) for x in leaves]
+        group = [
+            f"{'decay' if d else 'rest'}_{x.dtype}" for d, x in zip(decay, leaves, strict=True)
+        ]
+        names = sorted(set(group))
+        shapes = [x.shape for x in leaves]
+        flat_def = jax.tree.structure({g: 0 for g in names})
+
+        def flatten(tree):
+            parts = list(zip(treedef.flatten_up_to(tree), group, strict=True))
+            return {g: jnp.concatenate([jnp.ravel(x) for x, h in parts if h == g]) for g in names}
+
+        def unflatten(flat):
+            offsets, out = dict.fromkeys(names, 0), []
+            for shape, g in zip(shapes, group, strict=True):
+                n, start = math.prod(shape), offsets[g]
+                out.append(flat[g][start : start + n].reshape(shape))
+                offsets[g] = start + n
+            return treedef.unflatten(out)
+
+        def per_param(x):  # a subtree laid out as the parameters (Adam's mu, nu, momentum)
+            return jax.tree.structure(x) == treedef
+
+        def per_group(x):
+            return jax.tree.structure(x) == flat_def
+
+        flat_state = jax.tree.map(lambda x: flatten(x) if per_param(x) else x, state,
+                                  is_leaf=per_param)  # fmt: skip
+        mask = None if decays is None else (lambda p: {g: g.startswith("decay") for g in p})
+        flat_updates, flat_state = build(mask).update(flatten(updates), flat_state, flatten(params))
+        state = jax.tree.map(lambda x: unflatten(x) if per_group(x) else x, flat_state,
+                             is_leaf=per_group)  # fmt: skip
+        return unflatten(flat_updates), state
+
+    return optax.GradientTransformation(tree_tx.init, update)
 
 
 # ----------------------------------------------------------------------------- step

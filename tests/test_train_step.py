@@ -310,6 +310,43 @@ def test_weight_decay_skips_biases_and_norms():
     assert np.isfinite(optax.global_norm(u))
 
 
+@pytest.mark.parametrize("name, clip", [("adamw", 0.0), ("adamw", 1.0), ("sgd", 0.0)])
+def test_flat_update_equals_optax_leaf_by_leaf(name, clip):
+    """The flat-vector update against the same optax chain run leaf by leaf: the same
+    state layout (checkpoints are unchanged), equal updates and states after 3 steps; bit
+    for bit without clipping, within rounding with it (the global norm adds in another
+    order). Leaves of two dtypes and both weight-decay groups."""
+    c = small_config()
+    c.optim.name, c.optim.grad_clip, c.optim.weight_decay = name, clip, 0.1
+    c.optim.momentum = 0.9
+    rng = np.random.default_rng(0)
+    params = {
+        "conv": {"kernel": jnp.asarray(rng.normal(size=(3, 3, 2, 4)), jnp.float32)},
+        "norm": {"scale": jnp.ones((4,)), "bias": jnp.zeros((4,), jnp.bfloat16)},
+        "head": jnp.asarray(rng.normal(size=(4, 5)), jnp.bfloat16),
+    }
+    flat = train.make_optimizer(c, 10)
+    leafwise = train.make_optimizer(c, 10, leafwise=True)
+    s_flat = s_leaf = flat.init(params)
+    assert jax.tree.structure(s_flat) == jax.tree.structure(leafwise.init(params))
+    p_flat = p_leaf = params
+    for _ in range(3):
+        g = jax.tree.map(lambda x: jnp.asarray(rng.normal(size=x.shape), x.dtype), params)
+        u_flat, s_flat = jax.jit(flat.update)(g, s_flat, p_flat)
+        u_leaf, s_leaf = jax.jit(leafwise.update)(g, s_leaf, p_leaf)
+        p_flat, p_leaf = optax.apply_updates(p_flat, u_flat), optax.apply_updates(p_leaf, u_leaf)
+    assert jax.tree.structure(s_flat) == jax.tree.structure(s_leaf)
+    for a, b in zip(
+        jax.tree.leaves((p_flat, s_flat)), jax.tree.leaves((p_leaf, s_leaf)), strict=True
+    ):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+        if clip:
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7)
+        else:
+            np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize(
     "change, match",
     [
