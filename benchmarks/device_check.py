@@ -156,9 +156,11 @@ def grad(a) -> dict:
         return jnp.mean(out["logits"] ** 2) + sum(jnp.mean(z**2) for z in out["aux_logits"])
 
     g = jax.jit(jax.grad(loss))
-    ref = g(variables["params"], variables["batch_stats"], x)
     vg, xg = jax.device_put(variables, gpu), jax.device_put(x, gpu)
+    # Both at "highest" (a CPU computes float32 matmuls in full either way): where the
+    # device is the CPU itself, the reference and the checked run are one program.
     with _precision("highest"):
+        ref = g(variables["params"], variables["batch_stats"], x)
         got = g(vg["params"], vg["batch_stats"], xg)
     flat_ref = dict(jax.tree_util.tree_leaves_with_path(ref))
     errs = {
@@ -317,7 +319,9 @@ def train_step(a) -> dict:
     rows = []
     dev = jax.devices()[0]
     for name, width, views in a.train_settings:
-        rate, total, compiled = measure(a.variant, width, views, a.batch, a.steps, *a.train_policy)
+        rate, total, compiled = measure(
+            a.variant, width, views, a.batch, a.steps, *a.train_policy, a.train_height
+        )
         step_ms = 1e3 * a.batch / rate
         try:
             stats = dev.memory_stats() or {}
@@ -326,7 +330,7 @@ def train_step(a) -> dict:
         rows.append(
             {
                 "setting": name,
-                "image": f"64x{width // views}",
+                "image": f"{a.train_height}x{width // views}",
                 "batch": a.batch,
                 "dtype": a.train_policy[0],
                 "remat": a.train_policy[1],
@@ -346,14 +350,27 @@ def loop(a) -> dict:
     the demo's config (synthetic scenes, generated into a temporary folder)."""
     import tempfile
 
-    from benchmarks.train_throughput import LOOP_TARGET_RATIO, loop_configs, loop_overhead
+    from benchmarks.train_throughput import (
+        LOOP_TARGET_RATIO,
+        STEP_SCHEDULE_STEPS,
+        loop_configs,
+        loop_overhead,
+        step_config,
+    )
 
     _, config = loop_configs(a.loop_steps)[0]
-    if a.quick:  # the test model on small images and few scans
-        config.model.variant = "test"
-        config.data.height, config.data.width = 16, 64
-        config.data.synthetic_scans = (4, 1)
-        config.optim.batch_size = 2
+    if a.quick:
+        # The train section's step (model, recipe, shapes) on synthetic scans: the loop
+        # reuses its compiled program, so the smoke run compiles one train step, not two.
+        _, width, views = a.train_settings[0]
+        loop_cfg = config
+        config = step_config(a.variant, width, views, a.batch, *a.train_policy, a.train_height)
+        config.train = loop_cfg.train
+        config.train.num_steps = STEP_SCHEDULE_STEPS
+        config.ckpt, config.eval = loop_cfg.ckpt, loop_cfg.eval
+        config.data.dataset, config.data.root = "synthetic", ""
+        config.data.synthetic_scans, config.data.train_split = (4, 1), ("00",)
+        config.data.val_split = ("01",)
     with tempfile.TemporaryDirectory() as tmp:
         r = loop_overhead(config, a.loop_steps, a.loop_rounds, pathlib.Path(tmp))
     return {**r, "loop_steps": a.loop_steps, "target_ratio": LOOP_TARGET_RATIO}
@@ -484,7 +501,7 @@ def main(argv=None) -> int:
     if a.quick:
         a.variant, a.grad_variant, a.parity_size = "test", "test", (16, 64)
         a.speed_sizes, a.reps, a.batch, a.steps = [(16, 64)], 2, 2, 1
-        a.train_settings = [("STR Z=2", 128, 2)]
+        a.train_settings, a.train_height = [("STR Z=2", 128, 2)], 16
         # float32 without remat: on a CPU the bf16 + remat step compiles three times longer
         a.train_policy = ("float32", False)
         a.peer_size = (16, 64)
@@ -493,7 +510,7 @@ def main(argv=None) -> int:
     else:
         a.variant, a.grad_variant, a.parity_size = "base", "tiny", (64, 512)
         a.speed_sizes, a.reps, a.batch, a.steps = [(64, 2048), (64, 384)], 10, 32, 3
-        a.train_settings = [("STR Z=5", 1920, 5), ("full width", 2048, 1)]
+        a.train_settings, a.train_height = [("STR Z=5", 1920, 5), ("full width", 2048, 1)], 64
         a.train_policy = ("bfloat16", True)  # the paper-scale configs' dtype and remat
         a.peer_size = (64, 2048)
         a.peer_networks = ("fidnet", "cenet")

@@ -43,9 +43,10 @@ from configs import demo, kitti
 from rangeformer_jax import models, train
 
 
-def step_config(variant, width, views, batch, dtype, remat):
+def step_config(variant, width, views, batch, dtype, remat, height=64):
     """configs/kitti.py:base with the model and image settings of one measurement."""
     c = kitti.get_config("base")
+    c.data.height = height
     c.model.variant = variant
     c.model.dtype = dtype
     c.model.remat = remat
@@ -67,12 +68,15 @@ def total_bytes(mem) -> int:
     )
 
 
-def measure(variant, width, views, batch, steps, dtype, remat):
+STEP_SCHEDULE_STEPS = 1000  # the measured step's schedule length (never reached)
+
+
+def measure(variant, width, views, batch, steps, dtype, remat, height=64):
     """(scans/s, the step's total bytes or None, the compiled step that was timed)."""
-    c = step_config(variant, width, views, batch, dtype, remat)
+    c = step_config(variant, width, views, batch, dtype, remat, height)
     mesh = train.make_mesh(c)
     model = models.build(c.model)
-    tx = train.make_optimizer(c, 1000)
+    tx = train.make_optimizer(c, STEP_SCHEDULE_STEPS)
     state, shardings = train.create_train_state(c, model, tx, mesh)
     step = train.make_train_step(c, model, tx, mesh, shardings)
     h, w = c.data.height, width // views

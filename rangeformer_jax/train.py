@@ -241,7 +241,10 @@ def make_optimizer(
     jitted step."""
     groups = {"optim": config.optim.to_dict(), "schedule": config.schedule.to_dict()}
     key = json.dumps(groups, sort_keys=True)
-    n = None if steps_per_epoch is None else int(steps_per_epoch)
+    # Only CENet's schedules count epochs: for the others the epoch's length changes
+    # nothing, and must not make another optimizer (and another compiled step).
+    epochs = config.schedule.name in ("cosine_restarts", "warmup_decay")
+    n = None if steps_per_epoch is None or not epochs else int(steps_per_epoch)
     return models.reused(_optimizer, key, int(total_steps), n, bool(leafwise))
 
 

@@ -33,7 +33,7 @@ os.environ.update(allocator.hugepage_environ() or {})
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-jax.config.update("jax_disable_most_optimizations", True)
+jax.config.update("jax_disable_most_optimizations", os.environ.get("NOOPT", "1") == "1")
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_DATA = pathlib.Path(

@@ -30,7 +30,7 @@ def test_quick_run_writes_every_section(tmp_path, capsys):
     loop = secs["loop"]["result"]
     assert len(loop["alone_s"]) == len(loop["loop_s"]) == 1 and loop["ratio"] > 0
     md = (tmp_path / "device_check.md").read_text()
-    assert "## train" in md and "| STR Z=2 | 64x64 | 2 |" in md and "## loop" in md
+    assert "## train" in md and "| STR Z=2 | 16x64 | 2 |" in md and "## loop" in md
     assert md.strip() in capsys.readouterr().out
 
 
