@@ -61,13 +61,46 @@ def _args(root, workdir, mode="train"):
     ]
 
 
-def _start(n, root, workdir, *extra, mode="train", distributed=True):
+def _slurm_job_id() -> int:
+    """A job id whose coordinator port (jax's SLURM rule: 61440 + id mod 4096) is free."""
+    for _ in range(100):
+        job_id = 4096 * 1000 + int(np.random.default_rng().integers(4096))
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", 61440 + job_id % 4096))
+            except OSError:
+                continue
+        return job_id
+    raise RuntimeError("no free port in 61440-65535")
+
+
+def _slurm_environ(n: int, i: int, job_id: int) -> dict:
+    """What `srun --ntasks=n` on one node sets for task i (and nothing of ours)."""
+    keys = {
+        "SLURM_JOB_ID": job_id, "SLURM_JOBID": job_id, "SLURM_STEP_ID": 0,
+        "SLURM_NTASKS": n, "SLURM_NPROCS": n, "SLURM_STEP_NUM_TASKS": n,
+        "SLURM_PROCID": i, "SLURM_LOCALID": i, "SLURM_NODEID": 0,
+        "SLURM_STEP_NODELIST": "127.0.0.1", "SLURM_JOB_NODELIST": "127.0.0.1",
+        "SLURM_NODELIST": "127.0.0.1", "SLURM_STEP_NUM_NODES": 1, "SLURM_JOB_NUM_NODES": 1,
+        "SLURM_NNODES": 1, "SLURM_TASKS_PER_NODE": n, "SLURM_STEP_TASKS_PER_NODE": n,
+    }  # fmt: skip
+    return {k: str(v) for k, v in keys.items()}
+
+
+def _start(n, root, workdir, *extra, mode="train", distributed=True, slurm=False):
     """`n` processes of one run (n = 1: one process of 4 devices; `distributed` joins it
-    to a coordinator of its own, as the reference does)."""
+    to a coordinator of its own, as the reference does). `slurm`: the processes are given
+    only what `srun` sets, and `--config.mesh.distributed=True` as
+    examples/slurm_train.sbatch has it; jax finds the coordinator, count and ids there."""
     port, procs = _free_port(), []
+    job_id = _slurm_job_id() if slurm else None
     for i in range(n):
         cmd = [sys.executable, *_args(root, workdir, mode), *extra]
-        if distributed:
+        env = subprocess_env(4 // n)
+        if slurm:
+            cmd.append("--config.mesh.distributed=True")
+            env.update(_slurm_environ(n, i, job_id))
+        elif distributed:
             cmd += [
                 "--config.mesh.distributed=True",
                 f"--config.mesh.coordinator_address=127.0.0.1:{port}",
@@ -75,11 +108,7 @@ def _start(n, root, workdir, *extra, mode="train", distributed=True):
                 f"--config.mesh.process_id={i}",
             ]
         log = open(f"{workdir}.{mode}.{len(procs)}.log", "w")  # noqa: SIM115 - closed in _wait
-        procs.append(
-            subprocess.Popen(
-                cmd, cwd=REPO, env=subprocess_env(4 // n), stdout=log, stderr=subprocess.STDOUT
-            )
-        )
+        procs.append(subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT))
         procs[-1].log = log
     return procs
 
@@ -99,8 +128,10 @@ def _wait(procs, timeout=TIMEOUT_S) -> list[tuple[int, str]]:
     return out
 
 
-def _run(n, root, workdir, *extra, mode="train", distributed=True):
-    results = _wait(_start(n, root, workdir, *extra, mode=mode, distributed=distributed))
+def _run(n, root, workdir, *extra, mode="train", distributed=True, slurm=False):
+    results = _wait(
+        _start(n, root, workdir, *extra, mode=mode, distributed=distributed, slurm=slurm)
+    )
     for i, (rc, log) in enumerate(results):
         assert rc == 0, f"process {i} of {n}: exit {rc}\n{log[-4000:]}"
     return [log for _, log in results]
@@ -181,7 +212,10 @@ def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(
     step-4 checkpoint is still being written (checked to be unfinished: orbax's temporary
     directory): process 0 stops, non-zero, naming it, within the heartbeat timeout; the
     restart ignores the half-written checkpoint, resumes from the last complete one and
-    ends with exactly the losses and weights of the uninterrupted run."""
+    ends with exactly the losses and weights of the uninterrupted run. The restart is
+    started as SLURM starts a job's tasks: only srun's variables, no coordinator, count or
+    id of ours (jax reads them from SLURM_STEP_NODELIST, SLURM_JOB_ID, SLURM_NTASKS,
+    SLURM_PROCID)."""
     two, one, _ = runs
     work = _resumable_copy(one, tmp_path / "killed", 2)
     procs = _start(2, synthetic_root, work)
@@ -199,8 +233,10 @@ def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(
     assert rc0 != 0 and time.time() - t0 < HEARTBEAT_S + 30
     assert "unhealthy" in log0 and "stopped sending heartbeats" in log0, log0[-3000:]
     assert steps_done(work) == [2] and [p.name for p in in_flight(work)] == half
-    logs = _run(2, synthetic_root, work)
+    logs = _run(2, synthetic_root, work, slurm=True)
     assert all("resumed from step 2" in log for log in logs)
+    # one run of two processes, not two runs of one: process 0 alone prints the table
+    assert "traffic-sign" in logs[0] and "traffic-sign" not in logs[1]
     assert _losses(work) == _losses(two)
     _assert_same_params(work, two)
 
