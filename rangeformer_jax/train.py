@@ -457,14 +457,16 @@ class MetricsLog:
     # to a local folder and uploaded at the same times.
     UPLOAD_EVERY_S = 30.0
 
-    def __init__(self, workdir, tensorboard: bool):
+    def __init__(self, workdir, tensorboard: bool, resumed_at: int | None = None):
         workdir = storage.path(workdir)
         self.path = workdir / "metrics.jsonl"
         self.writer = None
         self.remote = storage.is_url(workdir) and distributed.is_primary()
         self._text, self._uploaded, self._tb = "", 0.0, None
-        if self.remote and self.path.is_file():  # a resumed run's lines first
-            self._text = self.path.read_text()
+        if distributed.is_primary() and self.path.is_file():
+            # A resumed run's lines first (a bucket's file is rewritten whole).
+            text = self.path.read_text() if resumed_at is None else self._up_to(resumed_at)
+            self._text = text if self.remote else ""
         if tensorboard and distributed.is_primary():
             from tensorboardX import SummaryWriter
 
@@ -473,6 +475,23 @@ class MetricsLog:
                 self._tb = (pathlib.Path(tempfile.mkdtemp(prefix="rangeformer-tb-")), events)
                 events = self._tb[0]
             self.writer = SummaryWriter(str(events))
+
+    def _up_to(self, step: int) -> str:
+        """The file cut to the lines of steps up to `step`, the checkpoint a run resumes
+        from: a stopped run's later lines (and a line it left half-written) describe steps
+        the resumed run computes again, and would be there twice."""
+        text = self.path.read_text()
+
+        def kept(line: str) -> bool:
+            try:
+                return int(json.loads(line)["step"]) <= step
+            except (ValueError, KeyError, TypeError):
+                return False
+
+        out = "".join(x for x in text.splitlines(keepends=True) if kept(x))
+        if out != text:
+            self.path.write_text(out)
+        return out
 
     def write(self, step: int, split: str, values: Mapping[str, Any]):
         if not distributed.is_primary():
@@ -660,7 +679,8 @@ def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
     if config.model.init_from and not resumed:
         state, _ = init_from(config, state, shardings, workdir)
     step_fn = make_train_step(config, model, tx, mesh, shardings)
-    mlog = MetricsLog(workdir, config.train.tensorboard)
+    at = int(jax.device_get(state.step)) if resumed else None
+    mlog = MetricsLog(workdir, config.train.tensorboard, resumed_at=at)
     if loader.skipped_scans:  # data.on_bad_scan=skip: counted in the run's metrics
         counts = {"skipped_scans": len(loader.skipped_scans), "train_scans": loader.num_scans}
         mlog.write(int(jax.device_get(state.step)), "data", counts)

@@ -237,6 +237,9 @@ def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(
     assert all("resumed from step 2" in log for log in logs)
     # one run of two processes, not two runs of one: process 0 alone prints the table
     assert "traffic-sign" in logs[0] and "traffic-sign" not in logs[1]
+    # the killed run's lines after step 2 are gone, not doubled by the steps done again
+    lines = [(m["step"], m["split"]) for m in _metrics(work)]
+    assert len(lines) == len(set(lines)) == 6
     assert _losses(work) == _losses(two)
     _assert_same_params(work, two)
 
