@@ -13,9 +13,11 @@ device_check` runs it too (only where jax's default backend is the GPU) and reco
 it prints in BENCHMARKS.md. Sections, each timed, each failure recorded without stopping
 the others, the rest skipped once ``--budget-s`` is spent:
 
-1. ``parity``: the ``base`` model's logits at 64x512 on the GPU (float32 at default and at
-   "highest" matmul precision, bfloat16) against the same parameters on the host's CPU in
-   float32 (relative L2 error, argmax agreement); cuDNN against XLA attention at the
+1. ``parity``: the ``base`` encoder + semantic head's logits at 64x512 on the GPU (float32
+   at default and at "highest" matmul precision, bfloat16; the forward section's
+   functions, so on a CPU the two share their programs) against the same parameters on
+   the host's CPU in float32 (relative L2 error, argmax agreement); the REM stem before
+   them is in the grad section's model. cuDNN against XLA attention at the
    stage-1 shape of 64x2048.
 2. ``train``: the real train step of ``configs/kitti.py:base`` in bfloat16 with remat
    (``--quick``: float32, no remat) at batch 32, STR 64x384 (Z = 5) then full 64x2048:
@@ -87,18 +89,29 @@ def _init(model, h, w, channels=6):
     return models.init_variables(model, key(0), key(1), (1, h, w, channels))
 
 
+def _model(a, dtype: str, attention: str):
+    return get_model(a.variant, K, dtype=dtype, block_epsilon=1e-5, attn_implementation=attention)
+
+
+def _logits(model):
+    """The encoder + semantic head from REM's features [B, H, W, C] to logits (jitted; the
+    same program for equal models, `models.reused`)."""
+    return models.reused(_logits_program, model)
+
+
+def _logits_program(model):
+    return jax.jit(lambda v, e: model.apply(v, e, method=RangeFormer.forward_features)["logits"])
+
+
 def parity(a) -> dict:
     h, w = a.parity_size
     gpu, cpu = jax.devices()[0], jax.devices("cpu")[0]
-    m32 = get_model(a.variant, K, block_epsilon=1e-5)
-    m16 = get_model(a.variant, K, dtype="bfloat16", block_epsilon=1e-5)
+    m32, m16 = (_model(a, dtype, "xla") for dtype in ("float32", "bfloat16"))
     # Committed to the CPU (device_put), so the reference runs there.
     variables = jax.device_put(_init(m32, 16, 64), cpu)
-    x = jax.device_put(jax.random.normal(jax.random.key(2), (1, h, w, 6)), cpu)
-    # One jitted function per model: each compiles once per device and precision.
-    logits = {
-        m: jax.jit(lambda v, x, m=m: m.apply(v, x, train=False)["logits"]) for m in (m32, m16)
-    }
+    features = VARIANTS[a.variant]["rem_features"][-1]
+    x = jax.device_put(jax.random.normal(jax.random.key(2), (1, h, w, features)), cpu)
+    logits = {m: _logits(m) for m in (m32, m16)}  # each compiles once per device, precision
     ref = np.asarray(logits[m32](variables, x))
     vg, xg = jax.device_put(variables, gpu), jax.device_put(x, gpu)
     out = {"size": f"{h}x{w}", "device": gpu.device_kind}
@@ -186,19 +199,14 @@ def forward(a) -> dict:
     runs = [("float32", "xla", None), ("float32", "xla", "highest"), ("bfloat16", "xla", None)]
     if jax.default_backend() == "gpu":
         runs.append(("bfloat16", "cudnn", None))
-    models = {
-        (dt, impl): get_model(a.variant, K, dtype=dt, block_epsilon=1e-5, attn_implementation=impl)
-        for dt, impl, _ in runs
-    }
-    variables = _init(models[("float32", "xla")], 16, 64, 6)
+    nets = {(dt, impl): _model(a, dt, impl) for dt, impl, _ in runs}
+    variables = _init(nets[("float32", "xla")], 16, 64, 6)
     hf = _hf_peer(a)
     for h, w in a.speed_sizes:
         e = jax.random.normal(jax.random.key(1), (1, h, w, VARIANTS[a.variant]["rem_features"][-1]))
         for dtype, impl, precision in runs:
-            m = models[(dtype, impl)]
-            f = jax.jit(
-                lambda v, e, m=m: m.apply(v, e, method=RangeFormer.forward_features)["logits"]
-            )
+            m = nets[(dtype, impl)]
+            f = _logits(m)
             row = {
                 "size": f"{h}x{w}", "who": "ours", "dtype": jnp.dtype(m.dtype).name,
                 "attention": impl, "matmul": precision or "default",
