@@ -23,6 +23,11 @@ os.environ["XLA_FLAGS"] = (
     os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count=8 {TEST_XLA_FLAGS}"
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# Two xdist workers share the two cores: one thread each for numpy's BLAS and torch's
+# OpenMP, whose waiting threads spin on the core the other worker needs (peers and
+# classics tests: 164 s of CPU against 145 s).
+for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(var, "1")
 # XLA's CPU runtime faults each step's temporaries in 4 KiB pages unless glibc asks for
 # huge pages (rangeformer_jax/data/allocator.py). xdist's workers and the tests'
 # subprocesses start after this and inherit it; launch.py re-runs itself instead.
@@ -33,7 +38,7 @@ os.environ.update(allocator.hugepage_environ() or {})
 import jax  # noqa: E402
 import pytest  # noqa: E402
 
-jax.config.update("jax_disable_most_optimizations", os.environ.get("NOOPT", "1") == "1")
+jax.config.update("jax_disable_most_optimizations", True)
 
 REPO = pathlib.Path(__file__).resolve().parents[1]
 SHARED_DATA = pathlib.Path(
