@@ -73,19 +73,33 @@ pytestmark_group = pytest.mark.xdist_group("trained_run")
 
 @pytest.fixture(scope="module")
 def on_the_fly(trained_run):
-    """The robustness run of the trained model, as --mode=robustness makes it."""
+    """The robustness run of the trained model, as --mode=robustness makes it, and the
+    corrupted scans it scored: {(corruption, severity, scan index): scan}."""
     cfg, workdir, _ = trained_run
     import time
 
+    scored, make_loader = {}, robustness.corrupted_loader
+
+    def recording(ds, corruption, severity, seed):
+        load = make_loader(ds, corruption, severity, seed)
+
+        def recorded(index, record):
+            scored[corruption, severity, index] = scan = load(index, record)
+            return scan
+
+        return recorded
+
     t = time.perf_counter()
-    result = robustness.robustness_workdir(None, workdir, visualize=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(robustness, "corrupted_loader", recording)
+        result = robustness.robustness_workdir(None, workdir, visualize=True)
     print(f"robustness run: {time.perf_counter() - t:.1f} s")
-    return cfg, workdir, result
+    return cfg, workdir, result, scored
 
 
 @pytestmark_group
 def test_robustness_mode_on_trained_run(on_the_fly, capsys):
-    cfg, workdir, result = on_the_fly
+    cfg, workdir, result, _ = on_the_fly
     predictor = inference.Predictor.from_workdir(workdir)
     clean = evaluation.evaluate(predictor, cfg.data, "val", progress=False)
     # The one evaluator: the clean row is --mode=eval's number to the last digit.
@@ -117,11 +131,13 @@ def test_robustness_mode_on_trained_run(on_the_fly, capsys):
 
 @pytestmark_group
 def test_released_layout_reads_as_the_generated_copies(on_the_fly, tmp_path):
-    """A released-layout copy written from our generated copies (noise labels written as
-    Robo3D's raw ids 21 / 22 / 23) scores as the generated run, complete with all 8."""
-    cfg, workdir, generated = on_the_fly
+    """A released-layout copy written from the corrupted copies the generated run scored
+    (noise labels written as Robo3D's raw ids 21 / 22 / 23) scores as that run, complete
+    with all 8."""
+    cfg, workdir, generated, scored = on_the_fly
     ds = datasets.get(cfg.data.dataset)
     records = ds.scan_records(cfg.data, "val")
+    assert len(scored) == len(C.CORRUPTIONS) * len(C.SEVERITIES) * len(records)
     inv = L.SEMANTIC_KITTI.inverse_lut()
     root = tmp_path / "kitti_c"
     for c in C.CORRUPTIONS:
@@ -130,7 +146,7 @@ def test_released_layout_reads_as_the_generated_copies(on_the_fly, tmp_path):
             (out / "velodyne").mkdir(parents=True)
             (out / "labels").mkdir()
             for i, rec in enumerate(records):
-                scan = robustness.corrupted_loader(ds, c, s, 0)(i, rec)
+                scan = scored[c, s, i]
                 pts, sem = scan["points"], scan["semantic"]
                 raw = inv[sem].astype(np.uint32)
                 raw[sem == 0] = np.array([0, 21, 22, 23], np.uint32)[
