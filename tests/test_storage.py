@@ -290,6 +290,17 @@ def _spoil(root) -> tuple[str, str]:
     return str(scan), str(label)
 
 
+def _check_skipped_in_metrics(c, workdir) -> None:
+    """With data.on_bad_scan=skip the run starts without them and its metrics say so."""
+    c.data.on_bad_scan = "skip"
+    run = train.setup(c, workdir)  # the step is not run: nothing compiles for it
+    try:
+        (line,) = [m for m in _metrics(workdir) if m["split"] == "data"]
+        assert (line["step"], line["skipped_scans"], line["train_scans"]) == (0, 2, 1)
+    finally:
+        run.close()
+
+
 def _check_bad_scans(root, run_config) -> None:
     from rangeformer_jax.data import pipeline
 
@@ -316,9 +327,11 @@ def test_bad_training_files_are_found_before_step_1(synthetic_root, run_config, 
     with pytest.raises(semantic_kitti.DataError, match="2 of 3 training scans are bad"):
         train.setup(c, tmp_path / "stopped")
     assert not (tmp_path / "stopped" / "metrics.jsonl").exists()  # before anything ran
+    _check_skipped_in_metrics(c, tmp_path / "skipping")
 
 
 def test_bad_training_files_in_a_bucket_are_found_before_step_1(bucket, synthetic_root, run_config):
     root = _fresh(bucket) / "data"
     storage.upload_tree(synthetic_root, root)
     _check_bad_scans(root, run_config)
+    _check_skipped_in_metrics(run_config(root), root.parent / "skipping")
