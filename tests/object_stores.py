@@ -26,7 +26,12 @@ def watchdog():
     os._exit(3)
 threading.Thread(target=watchdog, daemon=True).start()
 if kind == "gcs":
+    import socketserver
     from gcp_storage_emulator.server import create_server
+    # The emulator serves one request at a time from a listen queue of socketserver's
+    # default 5: gcsfs's parallel requests (a loader reading while a run uploads) would
+    # be refused or reset beyond it.
+    socketserver.TCPServer.request_queue_size = 128
     create_server("127.0.0.1", port, in_memory=True).run()
 else:
     from moto.server import main
