@@ -275,9 +275,12 @@ def _optimizer(key: str, total_steps: int, steps_per_epoch: int | None, leafwise
 
     # optim.decay_on = "weights": no weight decay on biases and norm scales (1-D leaves).
     decays = None if o.get("decay_on", "weights") == "all" else (lambda p: p.ndim > 1)
-    if leafwise:
-        return build(None if decays is None else (lambda params: jax.tree.map(decays, params)))
-    return flat_update(build, decays)
+    return build(_tree_mask(decays)) if leafwise else flat_update(build, decays)
+
+
+def _tree_mask(decays):
+    """optax's weight-decay mask (a tree of bools) from `decays(leaf)`; None: every leaf."""
+    return None if decays is None else (lambda params: jax.tree.map(decays, params))
 
 
 def flat_update(build, decays=None) -> optax.GradientTransformation:
@@ -291,7 +294,7 @@ def flat_update(build, decays=None) -> optax.GradientTransformation:
     checkpoints keep their layout; the update flattens it, and flattens it back, on the
     way. Reductions over all leaves (the global norm of clipping) add in another order:
     equal up to float rounding."""
-    tree_tx = build(None if decays is None else (lambda params: jax.tree.map(decays, params)))
+    tree_tx = build(_tree_mask(decays))
 
     def update(updates, state, params=None):
         leaves, treedef = jax.tree.flatten(updates)
@@ -464,9 +467,12 @@ class MetricsLog:
         self.remote = storage.is_url(workdir) and distributed.is_primary()
         self._text, self._uploaded, self._tb = "", 0.0, None
         if distributed.is_primary() and self.path.is_file():
-            # A resumed run's lines first (a bucket's file is rewritten whole).
-            text = self.path.read_text() if resumed_at is None else self._up_to(resumed_at)
-            self._text = text if self.remote else ""
+            if resumed_at is not None:  # cut before anything is appended, local or not
+                self._text = self._up_to(resumed_at)
+            elif self.remote:
+                self._text = self.path.read_text()
+            # A bucket's file is rewritten whole, a resumed run's lines first.
+            self._text = self._text if self.remote else ""
         if tensorboard and distributed.is_primary():
             from tensorboardX import SummaryWriter
 
@@ -679,11 +685,11 @@ def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
     if config.model.init_from and not resumed:
         state, _ = init_from(config, state, shardings, workdir)
     step_fn = make_train_step(config, model, tx, mesh, shardings)
-    at = int(jax.device_get(state.step)) if resumed else None
-    mlog = MetricsLog(workdir, config.train.tensorboard, resumed_at=at)
+    at = int(jax.device_get(state.step))
+    mlog = MetricsLog(workdir, config.train.tensorboard, resumed_at=at if resumed else None)
     if loader.skipped_scans:  # data.on_bad_scan=skip: counted in the run's metrics
         counts = {"skipped_scans": len(loader.skipped_scans), "train_scans": loader.num_scans}
-        mlog.write(int(jax.device_get(state.step)), "data", counts)
+        mlog.write(at, "data", counts)
     return Run(config, mesh, loader, steps, model, state, shardings, step_fn, ckpt, mlog)
 
 
