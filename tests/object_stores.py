@@ -32,6 +32,28 @@ if kind == "gcs":
     # default 5: gcsfs's parallel requests (a loader reading while a run uploads) would
     # be refused or reset beyond it.
     socketserver.TCPServer.request_queue_size = 128
+    import gcp_storage_emulator.server as gse
+    # The emulator parses an upload's multipart body with the email package, which takes
+    # a line break before the closing boundary to be the content's: an object whose last
+    # byte is "\r" (gcsfs ends the content with "\n--boundary--") loses it. The content is
+    # cut from the raw body instead, less the one line break the delimiter begins with.
+    read_raw, read_data = gse._read_raw_data, gse._read_data
+    def keep_raw(handler):
+        handler.raw_body = read_raw(handler)
+        return handler.raw_body
+    def exact_content(handler, query):
+        data = read_data(handler, query)
+        ctype = handler.headers.get("Content-Type") or ""
+        if isinstance(data, dict) and "content" in data and ctype.startswith("multipart/related") \
+                and not handler.headers.get("Content-Encoding"):
+            body, mark = handler.raw_body, b"--" + ctype.split("boundary=", 1)[1].strip('"').encode()
+            first = body.index(mark)
+            eol = b"\r\n" if body[first + len(mark):].startswith(b"\r\n") else b"\n"
+            second = body.index(eol + mark, first + len(mark))
+            start = body.index(eol + eol, second + len(eol) + len(mark)) + 2 * len(eol)
+            data["content"] = body[start:body.rindex(eol + mark + b"--")]
+        return data
+    gse._read_raw_data, gse._read_data = keep_raw, exact_content
     create_server("127.0.0.1", port, in_memory=True).run()
 else:
     from moto.server import main

@@ -61,6 +61,10 @@ def test_path_layer_round_trip(bucket, tmp_path):
         semantic_kitti.read_scan(f"{base}/no.bin")
     with storage.local_copy(base / "scans" / "b.npy") as local:
         np.testing.assert_array_equal(np.load(local), points)
+    # any bytes come back as written: line breaks and the upload's boundary at the end too
+    for tail in (b"\r", b"\n", b"\r\n", b"--"):
+        storage.write_bytes(base / "tail", b"\x00ok" + tail)
+        assert (base / "tail").read_bytes() == b"\x00ok" + tail, tail
     (base / "notes.txt").unlink()
     assert not (base / "notes.txt").exists()
     # the synthetic generator's bytes are the same in a bucket as on disk
