@@ -168,9 +168,32 @@ class Checkpoints:
                 )
             except Exception as e:  # noqa: BLE001 - any failure means "not restorable"
                 _warn_unrestorable(s, self.directory, e)
+                self._set_aside(s)
                 continue
             return restored["state"], _from_jsonable(restored["data"]["iterator"]), s
         return None
+
+    def _set_aside(self, step: int) -> None:
+        """Move an unrestorable step out of the checkpoint folder, to
+        <checkpoints>.unrestorable/<step>[-n], so that the resumed run can save that step
+        again (orbax never overwrites one) and the files stay for a look."""
+        if distributed.is_primary():
+            aside = self.directory.with_name(f"{self.directory.name}.unrestorable")
+            target, n = aside / str(step), 0
+            while target.exists():
+                n += 1
+                target = aside / f"{step}-{n}"
+            if self.remote is None:
+                aside.mkdir(parents=True, exist_ok=True)
+                os.replace(self.local / str(step), target)
+            else:  # the marker first: a move cut short leaves an incomplete step
+                (self.remote / f"{step}{COMPLETE_SUFFIX}").unlink(missing_ok=True)
+                storage.upload_tree(self.local / str(step), target)
+                (self.remote / str(step)).rmtree()
+                shutil.rmtree(self.local / str(step))
+            log.warning("set checkpoint step %s aside in %s", step, target)
+        ocp.multihost.sync_global_processes(f"rangeformer_set_aside_{step}")
+        self.manager.reload()
 
     def best_step(self) -> int | None:
         return self.manager.best_step()

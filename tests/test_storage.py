@@ -105,6 +105,17 @@ def test_a_cut_short_checkpoint_upload_is_never_restored(bucket):
         assert step == 2 and data == {"pos": 5} and state["w"][0] == 5.0
     finally:
         ckpt.close()
+    # a complete step that does not restore (garbled) is set aside in the bucket
+    for obj in (remote / "2").rglob("*"):
+        obj.write_bytes(b"corrupted")
+    ckpt = checkpoint.Checkpoints(remote, keep=3, async_save=False)
+    try:
+        assert ckpt.restore({"w": np.zeros(3, np.float32)})[2] == 1
+    finally:
+        ckpt.close()
+    assert checkpoint.complete_steps(remote) == {1} and not (remote / "2").exists()
+    aside = remote.with_name("checkpoints.unrestorable") / "2"
+    assert {o.read_bytes() for o in aside.rglob("*")} == {b"corrupted"}
 
 
 # ----------------------------------------------------------------------------- errors

@@ -169,6 +169,32 @@ def test_best_checkpoint_is_tracked_across_a_restart(tmp_path, caplog):
     assert not [r for r in caplog.records if "did not provide metrics" in r.getMessage()]
 
 
+def test_an_unrestorable_step_is_set_aside_and_saved_again(tmp_path, caplog):
+    # A resumed run falls back to the older step, and reaching the garbled step again
+    # saves it (orbax never overwrites a step): the garbled files are kept aside.
+    tiny = lambda v: {"w": np.full(3, float(v), np.float32)}
+    ckpt = checkpoint.Checkpoints(tmp_path / "checkpoints", keep=3, async_save=False)
+    for step in (1, 2):
+        ckpt.save(step, tiny(step), {"pos": step})
+    ckpt.close()
+    garbled = sorted(f for f in (tmp_path / "checkpoints" / "2").rglob("*") if f.is_file())
+    for f in garbled:
+        f.write_bytes(b"corrupted")
+    ckpt = checkpoint.Checkpoints(tmp_path / "checkpoints", keep=3, async_save=False)
+    with caplog.at_level("WARNING", logger="rangeformer_jax"):
+        _, data, step = ckpt.restore(tiny(0))
+    assert (step, data) == (1, {"pos": 1}) and ckpt.all_steps() == [1]
+    aside = tmp_path / "checkpoints.unrestorable" / "2"
+    assert sorted(aside.rglob("*"))[-1].read_bytes() == b"corrupted"
+    assert any(f"aside in {aside}" in r.getMessage() for r in caplog.records)
+    ckpt.save(2, tiny(5), {"pos": 5})
+    ckpt.close()
+    ckpt = checkpoint.Checkpoints(tmp_path / "checkpoints", keep=3, async_save=False)
+    state, data, step = ckpt.restore(tiny(0))
+    ckpt.close()
+    assert (step, data, float(state["w"][0])) == (2, {"pos": 5}, 5.0)
+
+
 def test_options_that_default_to_none_can_be_set_from_the_command_line():
     # ml_collections refuses to override a plain None field (NoneType); these are typed
     # placeholders, so launch.py's --config.X=... reaches them. Parsed as launch.py does.
