@@ -46,7 +46,8 @@ if kind == "gcs":
         ctype = handler.headers.get("Content-Type") or ""
         if isinstance(data, dict) and "content" in data and ctype.startswith("multipart/related") \
                 and not handler.headers.get("Content-Encoding"):
-            body, mark = handler.raw_body, b"--" + ctype.split("boundary=", 1)[1].strip('"').encode()
+            boundary = ctype.split("boundary=", 1)[1].strip('"')
+            body, mark = handler.raw_body, b"--" + boundary.encode()
             first = body.index(mark)
             eol = b"\r\n" if body[first + len(mark):].startswith(b"\r\n") else b"\n"
             second = body.index(eol + mark, first + len(mark))
