@@ -197,13 +197,17 @@ def synthetic_root(tmp_path_factory) -> pathlib.Path:
 
 
 def trained_run_config(root):
-    """The run every test of "a trained model" reads: the `test` model at 16x64 on a
+    """The run every test of "a trained model" reads: the `test` model (float32) at 16x64 on a
     synthetic dataset, 4 steps of batch 2 on one device, checkpoints at steps 2 and 4, the
     periodic validation (eval.during_training: one sub-cloud) at step 2 and the final one
     (the inference group: RangePost over 2 sub-clouds x 2 STR views, kNN) at step 4."""
     from configs import demo
 
     c = demo.get_config("test")
+    # float32 on every host: "cpu_auto" is bfloat16_matmul on a CPU with bf16 dot
+    # instructions, where two differently fused programs (the numpy and the device path)
+    # round different float32 sums to bfloat16 and need not label every point alike.
+    c.model.dtype = "float32"
     c.data.root = str(root)
     c.data.height, c.data.width = 16, 64
     c.data.n_max = 140000
