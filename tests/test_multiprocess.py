@@ -45,6 +45,10 @@ def _args(root, workdir, mode="train"):
         f"--workdir={workdir}",
         f"--mode={mode}",
         f"--config.data.root={root}",
+        # FIDNet's test variant: what is shared across processes (batches, gradients,
+        # BatchNorm statistics, checkpoints, the scans of eval and predict) does not depend
+        # on the network, and each of the suite's dozen processes traces it in 2/3 the time
+        "--config.model.name=fidnet",
         "--config.data.height=16",
         "--config.data.width=64",
         "--config.data.n_max=140000",
