@@ -197,9 +197,9 @@ def synthetic_root(tmp_path_factory) -> pathlib.Path:
 
 
 def trained_run_config(root):
-    """The run every test of "a trained model" reads: the `test` model (float32) at 16x64 on a
-    synthetic dataset, 4 steps of batch 2 on one device, checkpoints at steps 2 and 4, the
-    periodic validation (eval.during_training: one sub-cloud) at step 2 and the final one
+    """The run every test of "a trained model" reads: FIDNet's `test` variant (float32) at
+    16x64 on a synthetic dataset, 4 steps of batch 2 on one device, checkpoints at steps 2
+    and 4, the periodic validation (eval.during_training: one sub-cloud) at step 2 and the final one
     (the inference group: RangePost over 2 sub-clouds x 2 STR views, kNN) at step 4."""
     from configs import demo
 
@@ -208,6 +208,11 @@ def trained_run_config(root):
     # instructions, where two differently fused programs (the numpy and the device path)
     # round different float32 sums to bfloat16 and need not label every point alike.
     c.model.dtype = "float32"
+    # FIDNet's test variant: what these tests check (the loop, checkpoints, buckets, the
+    # predictor, eval and predict) does not depend on the network, which RangeFormer's
+    # test variant takes three times as long to trace and compile (test_model and
+    # test_train_step cover RangeFormer's own training).
+    c.model.name = "fidnet"
     c.data.root = str(root)
     c.data.height, c.data.width = 16, 64
     c.data.n_max = 140000

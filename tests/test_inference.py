@@ -323,6 +323,7 @@ def test_final_training_validation_equals_eval_mode(trained):
 
 
 def _panoptic_predictor(c):
+    c.model.name = "rangeformer"  # the network with a panoptic head
     c.model.panoptic = c.data.panoptic = True
     model = models.build(c.model)
     rng = jax.random.PRNGKey(0)

@@ -1,10 +1,10 @@
 """The device path (inference_device: points to labels as one jitted program) against the
 numpy path (inference.Predictor's host stages), label for label.
 
-The trained `test` model of the session (conftest.trained_run: 16x64, RangePost 2 x STR 2
-views) labels the three real KITTI scans, a synthetic scan and an edge scan (duplicate
-points: equal depths in one pixel; NaN, infinite intensity, the origin, signed zeros,
-points above the field of view). Rows by ring run the real nuScenes scan through a
+The trained network of the session (conftest.trained_run: FIDNet's test variant at 16x64,
+RangePost 2 x STR 2 views) labels the three real KITTI scans, a synthetic scan and an edge
+scan (duplicate points: equal depths in one pixel; NaN, infinite intensity, the origin,
+signed zeros, points above the field of view). Rows by ring run the real nuScenes scan through a
 one-hot "oracle" model (the class of a pixel from its channels), which both paths call
 through the same `model.apply`, so the stitching is tested without a second network.
 """
