@@ -452,6 +452,24 @@ def shard_batch(batch: Mapping[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Ar
     }
 
 
+def _summary_writer():
+    """tensorboardX's SummaryWriter class. tensorboardX imports torch wherever torch is
+    installed (for torch tensors, which are never logged here): well over a second of every
+    run's start. Unless torch is already loaded, the import sees it absent."""
+    import sys
+
+    if "torch" in sys.modules:
+        from tensorboardX import SummaryWriter
+
+        return SummaryWriter
+    sys.modules["torch"] = None  # `import torch` raises ImportError meanwhile
+    try:
+        from tensorboardX import SummaryWriter
+    finally:
+        del sys.modules["torch"]
+    return SummaryWriter
+
+
 class MetricsLog:
     """JSON lines in workdir/metrics.jsonl and, optionally, TensorBoard event files."""
 
@@ -474,13 +492,11 @@ class MetricsLog:
             # A bucket's file is rewritten whole, a resumed run's lines first.
             self._text = self._text if self.remote else ""
         if tensorboard and distributed.is_primary():
-            from tensorboardX import SummaryWriter
-
             events = workdir / "tensorboard"
             if self.remote:
                 self._tb = (pathlib.Path(tempfile.mkdtemp(prefix="rangeformer-tb-")), events)
                 events = self._tb[0]
-            self.writer = SummaryWriter(str(events))
+            self.writer = _summary_writer()(str(events))
 
     def _up_to(self, step: int) -> str:
         """The file cut to the lines of steps up to `step`, the checkpoint a run resumes
