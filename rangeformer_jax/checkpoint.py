@@ -13,6 +13,10 @@ into a local staging folder, and the finished step is uploaded to WORKDIR/checkp
 <step>/ with a WORKDIR/checkpoints/<step>.complete marker written last: a step without
 its marker (an upload cut short) is never restored, and is replaced when that step is
 saved again. Opening such a workdir downloads its complete steps into the staging folder.
+
+A step that does not restore when a run resumes (garbled files) is moved, on disk or in the
+bucket, to WORKDIR/checkpoints.unrestorable/<step>: the run falls back to the step before
+and saves that step again when it gets there (orbax never overwrites a step).
 """
 
 from __future__ import annotations
