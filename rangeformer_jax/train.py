@@ -496,7 +496,10 @@ class MetricsLog:
             if self.remote:
                 self._tb = (pathlib.Path(tempfile.mkdtemp(prefix="rangeformer-tb-")), events)
                 events = self._tb[0]
-            self.writer = _summary_writer()(str(events))
+            # A resumed run's first event hides the stopped run's events of the steps it
+            # computes again (TensorBoard's purge: steps after the restored checkpoint).
+            purge = None if resumed_at is None else resumed_at + 1
+            self.writer = _summary_writer()(str(events), purge_step=purge)
 
     def _up_to(self, step: int) -> str:
         """The file cut to the lines of steps up to `step`, the checkpoint a run resumes

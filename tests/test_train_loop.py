@@ -60,6 +60,24 @@ def test_interrupted_run_resumes_exactly(uninterrupted, run_config, synthetic_ro
     resumed = [json.loads(x) for x in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     loss = lambda lines: [(x["step"], x["loss"]) for x in lines if x["split"] == "train"]
     assert loss(full) == loss(resumed)  # same batches after the restart
+    # TensorBoard: the restart's events file purges what the stopped run logged after step 2
+    first, second = sorted((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    assert not [e for e in _events(first) if e.HasField("session_log")]
+    (start,) = [e for e in _events(second) if e.HasField("session_log")]
+    assert start.step == 3 and start.session_log.status == start.session_log.START
+
+
+def _events(path):
+    """The Event protos of a TensorBoard events file (TFRecord framing: length, its CRC,
+    the record, its CRC)."""
+    from tensorboardX.proto import event_pb2
+
+    data, pos, out = path.read_bytes(), 0, []
+    while pos < len(data):
+        (n,) = np.frombuffer(data[pos : pos + 8], "<u8")
+        out.append(event_pb2.Event.FromString(data[pos + 12 : pos + 12 + int(n)]))
+        pos += 16 + int(n)
+    return out
 
 
 def _train_state(c, workdir):
