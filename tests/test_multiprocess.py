@@ -49,6 +49,7 @@ def _args(root, workdir, mode="train"):
         # BatchNorm statistics, checkpoints, the scans of eval and predict) does not depend
         # on the network, and each of the suite's dozen processes traces it in 2/3 the time
         "--config.model.name=fidnet",
+        "--config.model.dtype=float32",  # cpu_auto would depend on the host's CPU
         "--config.data.height=16",
         "--config.data.width=64",
         "--config.data.n_max=140000",
@@ -159,16 +160,38 @@ def _losses(workdir) -> dict[int, float]:
 
 @pytest.fixture(scope="module")
 def runs(synthetic_root, tmp_path_factory):
-    """(two processes' workdir, one process's workdir, their logs), 4 steps each, trained
-    at the same time."""
+    """(two processes' workdir, one process's workdir, logs), 4 steps each. The two-process
+    run loses a process: process 1 is frozen, then killed, while the step-4 checkpoint is
+    being written (checked to be unfinished: orbax's temporary directory); process 0 must
+    stop on its own. Both are then started again as SLURM starts a job's tasks (only
+    srun's variables, no coordinator, count or id of ours: jax reads them from
+    SLURM_STEP_NODELIST, SLURM_JOB_ID, SLURM_NTASKS, SLURM_PROCID) and finish the run; the
+    one-process reference trains meanwhile. logs: "lost" (what the loss left: process 0's
+    exit status, seconds to stop, log, and the checkpoints then), "two" (the restart's two
+    processes), "one"."""
     base = tmp_path_factory.mktemp("multiprocess")
     two, one = base / "two", base / "one"
-    procs = _start(2, synthetic_root, two, "--config.train.tensorboard=True")
-    procs += _start(1, synthetic_root, one)
-    results = _wait(procs)
-    for i, (rc, log) in enumerate(results):
-        assert rc == 0, f"process {i}: exit {rc}\n{log[-4000:]}"
-    return two, one, [log for _, log in results]
+    tb = "--config.train.tensorboard=True"
+    procs = _start(2, synthetic_root, two, tb)
+    deadline = time.time() + TIMEOUT_S
+    while not (in_flight(two) and steps_done(two) == [2]):
+        assert procs[1].poll() is None, "the run ended before its step-4 save was caught"
+        assert time.time() < deadline
+        time.sleep(0.002)
+    procs[1].send_signal(signal.SIGSTOP)  # it cannot finish its part of the save now
+    half = [p.name for p in in_flight(two)]
+    assert half, "the save completed before process 1 stopped"
+    procs[1].send_signal(signal.SIGKILL)
+    t0 = time.time()
+    (rc0, log0), _ = _wait(procs)
+    lost = {"rc0": rc0, "stop_s": time.time() - t0, "log0": log0, "half": half,
+            "steps": steps_done(two), "in_flight": [p.name for p in in_flight(two)]}  # fmt: skip
+    ref = _start(1, synthetic_root, one)
+    logs = {"lost": lost, "two": _run(2, synthetic_root, two, tb, slurm=True)}
+    ((rc, log),) = _wait(ref)
+    assert rc == 0, f"the one-process run: exit {rc}\n{log[-4000:]}"
+    logs["one"] = [log]
+    return two, one, logs
 
 
 def test_two_processes_train_as_one_process_and_only_process_0_writes(runs):
@@ -182,9 +205,13 @@ def test_two_processes_train_as_one_process_and_only_process_0_writes(runs):
     # printed by process 0 only (the other process validated its share of the scans).
     lines = [(m["step"], m["split"]) for m in _metrics(two)]
     assert len(lines) == len(set(lines)) == 6
-    assert len(list((two / "tensorboard").glob("events.out.tfevents.*"))) == 1
-    assert json.loads((two / "config.json").read_text())["mesh"]["num_processes"] == 2
-    assert "traffic-sign" in logs[0] and "traffic-sign" not in logs[1]  # the IoU table
+    # (one TensorBoard file per start of process 0: the run and its restart)
+    assert len(list((two / "tensorboard").glob("events.out.tfevents.*"))) == 2
+    # config.json: the restart's config, as given (SLURM's count is found at start: -1)
+    mesh = json.loads((two / "config.json").read_text())["mesh"]
+    assert mesh["distributed"] is True and mesh["num_processes"] == -1
+    restart = logs["two"]  # the IoU table: process 0 alone prints it
+    assert "traffic-sign" in restart[0] and "traffic-sign" not in restart[1]
     assert steps_done(two) == [2, 4] and not in_flight(two)
 
 
@@ -209,43 +236,24 @@ def test_a_two_process_checkpoint_resumes_in_one_process(runs, synthetic_root, t
     _assert_same_params(resumed, two)
 
 
-def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(
-    runs, synthetic_root, tmp_path
-):
-    """One process's checkpoint resumed by two; process 1 frozen then killed while the
-    step-4 checkpoint is still being written (checked to be unfinished: orbax's temporary
-    directory): process 0 stops, non-zero, naming it, within the heartbeat timeout; the
-    restart ignores the half-written checkpoint, resumes from the last complete one and
-    ends with exactly the losses and weights of the uninterrupted run. The restart is
-    started as SLURM starts a job's tasks: only srun's variables, no coordinator, count or
-    id of ours (jax reads them from SLURM_STEP_NODELIST, SLURM_JOB_ID, SLURM_NTASKS,
-    SLURM_PROCID)."""
-    two, one, _ = runs
-    work = _resumable_copy(one, tmp_path / "killed", 2)
-    procs = _start(2, synthetic_root, work)
-    deadline = time.time() + TIMEOUT_S
-    while not (in_flight(work) and max(steps_done(work)) == 2):
-        assert procs[1].poll() is None, "the run ended before its step-4 save was caught"
-        assert time.time() < deadline
-        time.sleep(0.002)
-    procs[1].send_signal(signal.SIGSTOP)  # it cannot finish its part of the save now
-    half = [p.name for p in in_flight(work)]
-    assert half, "the save completed before process 1 stopped"
-    procs[1].send_signal(signal.SIGKILL)
-    t0 = time.time()
-    (rc0, log0), _ = _wait(procs)
-    assert rc0 != 0 and time.time() - t0 < HEARTBEAT_S + 30
+def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(runs):
+    """The two-process run of `runs` lost process 1 during its step-4 save: process 0
+    stopped, non-zero, naming it, within the heartbeat timeout; the restart (as SLURM
+    starts it) ignored the half-written checkpoint, resumed from the last complete one and
+    ended with exactly the losses and weights of the one-process run."""
+    two, one, logs = runs
+    lost = logs["lost"]
+    assert lost["rc0"] != 0 and lost["stop_s"] < HEARTBEAT_S + 30
+    log0 = lost["log0"]
     assert "unhealthy" in log0 and "stopped sending heartbeats" in log0, log0[-3000:]
-    assert steps_done(work) == [2] and [p.name for p in in_flight(work)] == half
-    logs = _run(2, synthetic_root, work, slurm=True)
-    assert all("resumed from step 2" in log for log in logs)
-    # one run of two processes, not two runs of one: process 0 alone prints the table
-    assert "traffic-sign" in logs[0] and "traffic-sign" not in logs[1]
-    # the killed run's lines after step 2 are gone, not doubled by the steps done again
-    lines = [(m["step"], m["split"]) for m in _metrics(work)]
+    assert lost["steps"] == [2] and lost["in_flight"] == lost["half"]
+    restart = logs["two"]
+    assert all("resumed from step 2" in log for log in restart)
+    # the lost run's lines after step 2 are gone, not doubled by the steps done again
+    lines = [(m["step"], m["split"]) for m in _metrics(two)]
     assert len(lines) == len(set(lines)) == 6
-    assert _losses(work) == _losses(two)
-    _assert_same_params(work, two)
+    assert _losses(two) == _losses(one)
+    _assert_same_params(two, one)
 
 
 def test_eval_and_predict_split_the_scans_and_equal_one_process(runs, synthetic_root, tmp_path):
