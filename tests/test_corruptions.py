@@ -109,10 +109,12 @@ def _no_processes(*a, **k):
 
 @contextlib.contextmanager
 def _bounded(monkeypatch):
-    """Reference code run in this process: a real process is refused, and a run past
-    SCRIPT_TIMEOUT_S ends the worker with every thread's traceback instead of stalling
-    the suite."""
-    monkeypatch.setattr(multiprocessing.Process, "start", _no_processes)
+    """Reference code run in this process: a real process is refused (any start method),
+    and a run past SCRIPT_TIMEOUT_S ends the worker with every thread's traceback instead
+    of stalling the suite."""
+    # BaseProcess: every context's Process (fork, spawn, forkserver) and the pools and
+    # executors built on them start through it, not only multiprocessing.Process.
+    monkeypatch.setattr(multiprocessing.process.BaseProcess, "start", _no_processes)
     faulthandler.dump_traceback_later(SCRIPT_TIMEOUT_S, exit=True)
     try:
         yield
@@ -284,9 +286,10 @@ def test_fog_equals_robo3d_simulate_fog(monkeypatch, kitti_scan, nuscenes_scan, 
         ref.INTEGRAL_PATH = folder / "fog" / name / "original"
         ref.RNG = np.random.default_rng(7)
         p = ref.ParameterSet(alpha=np.float64(alpha), gamma=0.000001, beta=beta)
-        ref_pts, _, ref_lab, num_fog, _ = ref.simulate_fog(
-            p, points.copy(), raw.astype(np.uint32).reshape(-1, 1).copy(), 10
-        )
+        with _bounded(monkeypatch):
+            ref_pts, _, ref_lab, num_fog, _ = ref.simulate_fog(
+                p, points.copy(), raw.astype(np.uint32).reshape(-1, 1).copy(), 10
+            )
         assert num_fog > 0
         rng = np.random.default_rng(7)
         rng.integers(low=1, high=20, size=1)
@@ -335,12 +338,13 @@ def test_wet_ground_equals_robo3d(monkeypatch, kitti_scan, nuscenes_scan, sensor
         inp = points.copy()
         if sensor == C.NUSCENES:
             inp[:, 3] = inp[:, 3] / 255
-        ref_pts, ref_lab, _ = ref.ground_water_augmentation(
-            inp,
-            raw.astype(np.uint32).reshape(-1, 1) & 0xFFFF,
-            water_height=water,
-            noise_floor=floor,
-        )
+        with _bounded(monkeypatch):
+            ref_pts, ref_lab, _ = ref.ground_water_augmentation(
+                inp,
+                raw.astype(np.uint32).reshape(-1, 1) & 0xFFFF,
+                water_height=water,
+                noise_floor=floor,
+            )
         if sensor == C.NUSCENES:
             ref_pts[:, 3] = np.clip(ref_pts[:, 3] * 255, 0, 255)
         ours_pts, ours_lab = C.corrupt(
@@ -543,8 +547,9 @@ def test_snow_flakes_follow_robo3d_dart_throwing(monkeypatch):
         occ, rain = snow_lib.occupancy(rate, velocity), snow_lib.rainfall_rate(rate, velocity)
         assert occ == ref.compute_occupancy(rate, velocity)
         assert rain == pytest.approx(ref.snowfall_rate_to_rainfall_rate(rate, velocity), rel=1e-15)
-        theirs = [ref.dart_throwing(occ, rain, radius, np.random.default_rng(s), "gunn")
-                  for s in range(4)]  # fmt: skip
+        with _bounded(monkeypatch):
+            theirs = [ref.dart_throwing(occ, rain, radius, np.random.default_rng(s), "gunn")
+                      for s in range(4)]  # fmt: skip
         ours = [snow_lib.sample_particles(np.random.default_rng(10 + s), occ, rain, radius)
                 for s in range(4)]  # fmt: skip
         target = occ * np.pi * radius**2
