@@ -167,8 +167,8 @@ def runs(synthetic_root, tmp_path_factory):
     srun's variables, no coordinator, count or id of ours: jax reads them from
     SLURM_STEP_NODELIST, SLURM_JOB_ID, SLURM_NTASKS, SLURM_PROCID) and finish the run; the
     one-process reference trains meanwhile. logs: "lost" (what the loss left: process 0's
-    exit status, seconds to stop, log, and the checkpoints then), "two" (the restart's two
-    processes), "one"."""
+    exit status, seconds to stop, log, and the checkpoints then) and "two" (the restart's
+    two processes)."""
     base = tmp_path_factory.mktemp("multiprocess")
     two, one = base / "two", base / "one"
     tb = "--config.train.tensorboard=True"
@@ -190,7 +190,6 @@ def runs(synthetic_root, tmp_path_factory):
     logs = {"lost": lost, "two": _run(2, synthetic_root, two, tb, slurm=True)}
     ((rc, log),) = _wait(ref)
     assert rc == 0, f"the one-process run: exit {rc}\n{log[-4000:]}"
-    logs["one"] = [log]
     return two, one, logs
 
 
@@ -201,11 +200,12 @@ def test_two_processes_train_as_one_process_and_only_process_0_writes(runs):
     _assert_same_params(two, one)
     val = lambda w: [m for m in _metrics(w) if m["split"] == "val"]  # noqa: E731
     assert val(two) == val(one) and [m["step"] for m in val(two)] == [2, 4]
-    # Written once, by process 0: each metrics line once, one TensorBoard file, the table
-    # printed by process 0 only (the other process validated its share of the scans).
+    # Written once, by process 0: each metrics line once (the lost run's lines after step 2
+    # cut, not doubled by the restart), one TensorBoard file per start of process 0 (the
+    # run and its restart), the table printed by process 0 only (the other process
+    # validated its share of the scans).
     lines = [(m["step"], m["split"]) for m in _metrics(two)]
     assert len(lines) == len(set(lines)) == 6
-    # (one TensorBoard file per start of process 0: the run and its restart)
     assert len(list((two / "tensorboard").glob("events.out.tfevents.*"))) == 2
     # config.json: the restart's config, as given (SLURM's count is found at start: -1)
     mesh = json.loads((two / "config.json").read_text())["mesh"]
@@ -239,9 +239,10 @@ def test_a_two_process_checkpoint_resumes_in_one_process(runs, synthetic_root, t
 def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(runs):
     """The two-process run of `runs` lost process 1 during its step-4 save: process 0
     stopped, non-zero, naming it, within the heartbeat timeout; the restart (as SLURM
-    starts it) ignored the half-written checkpoint, resumed from the last complete one and
-    ended with exactly the losses and weights of the one-process run."""
-    two, one, logs = runs
+    starts it) ignored the half-written checkpoint and resumed from the last complete one.
+    That it then ended with the one-process run's losses, weights and metrics lines, each
+    once, is the first test's check of the same workdir."""
+    _, _, logs = runs
     lost = logs["lost"]
     assert lost["rc0"] != 0 and lost["stop_s"] < HEARTBEAT_S + 30
     log0 = lost["log0"]
@@ -249,11 +250,6 @@ def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(r
     assert lost["steps"] == [2] and lost["in_flight"] == lost["half"]
     restart = logs["two"]
     assert all("resumed from step 2" in log for log in restart)
-    # the lost run's lines after step 2 are gone, not doubled by the steps done again
-    lines = [(m["step"], m["split"]) for m in _metrics(two)]
-    assert len(lines) == len(set(lines)) == 6
-    assert _losses(two) == _losses(one)
-    _assert_same_params(two, one)
 
 
 def test_eval_and_predict_split_the_scans_and_equal_one_process(runs, synthetic_root, tmp_path):
