@@ -26,6 +26,7 @@ import math
 import os
 import pathlib
 import shutil
+import sys
 import tempfile
 import time
 from collections.abc import Mapping
@@ -456,8 +457,6 @@ def _summary_writer():
     """tensorboardX's SummaryWriter class. tensorboardX imports torch wherever torch is
     installed (for torch tensors, which are never logged here): well over a second of every
     run's start. Unless torch is already loaded, the import sees it absent."""
-    import sys
-
     if "torch" in sys.modules:
         from tensorboardX import SummaryWriter
 
