@@ -199,8 +199,9 @@ def synthetic_root(tmp_path_factory) -> pathlib.Path:
 def trained_run_config(root):
     """The run every test of "a trained model" reads: FIDNet's `test` variant (float32) at
     16x64 on a synthetic dataset, 4 steps of batch 2 on one device, checkpoints at steps 2
-    and 4, the periodic validation (eval.during_training: one sub-cloud) at step 2 and the final one
-    (the inference group: RangePost over 2 sub-clouds x 2 STR views, kNN) at step 4."""
+    and 4, the periodic validation (eval.during_training: one sub-cloud) at step 2 and the
+    final one (the inference group: RangePost over 2 sub-clouds x 2 STR views, kNN) at
+    step 4."""
     from configs import demo
 
     c = demo.get_config("test")
