@@ -1,16 +1,17 @@
-"""The paper's generic claims at demo scale: RangeAug and RangePost on three networks.
+"""The paper's generic claims at demo scale: RangeAug and RangePost on every network.
 
-    python benchmarks/ablation.py                  # 3 networks x RangeAug on/off, 80 steps each
-    python benchmarks/ablation.py --steps 20       # a smoke run
+    python benchmarks/ablation.py                  # 7 networks x RangeAug on/off, 80 steps each
+    python benchmarks/ablation.py --networks fidnet,salsanext --steps 20   # a smoke run
 
 A small-scale reproduction of the paper's ablations (§4, the augmentation and
-post-processing tables, run there on RangeFormer, FIDNet and CENet), labelled as such: each
-network's `tiny` variant trains on the synthetic demo scenes (configs/demo.py: 40 training
-scans, 32x256, batch 4) for the same number of steps with and without RangeAug (Mix,
-Union, Paste, Shift; CommonAug stays), and each trained model is scored on the demo's
-validation scans with and without RangePost (3 sub-clouds vs 1), kNN post-processing in
-both, by the one evaluator (`evaluation.evaluate`). Same seed everywhere. Prints the table
-and draws docs/ablation.png (shown in BENCHMARKS.md).
+post-processing tables, run there on RangeFormer, FIDNet and CENet), labelled as such, on
+those three and the classics (RangeNet++'s DarkNet21, SqueezeSeg, SqueezeSegV2, SalsaNext;
+``common.DEMO_NETWORKS``): each network's smallest variant trains on the synthetic demo
+scenes (configs/demo.py: 40 training scans, 32x256, batch 4) for the same number of steps
+with and without RangeAug (Mix, Union, Paste, Shift; CommonAug stays), and each trained
+model is scored on the demo's validation scans with and without RangePost (3 sub-clouds vs
+1), kNN post-processing in both, by the one evaluator (`evaluation.evaluate`). Same seed
+everywhere. Prints the table and draws docs/ablation.png (shown in BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ try:
 except ModuleNotFoundError:  # run as `python benchmarks/ablation.py`
     import common
 
-NETWORKS = {"rangeformer": {}, "fidnet": {"activation": "leaky_relu"}, "cenet": {}}
+NETWORKS = tuple(common.DEMO_NETWORKS)
 
 
 def run_config(network: str, range_aug: bool, steps: int, root: pathlib.Path | None):
@@ -34,11 +35,7 @@ def run_config(network: str, range_aug: bool, steps: int, root: pathlib.Path | N
     # The batch and peak of the recorded ablation (the demo's before it moved to batch 2).
     c.optim.batch_size = 4
     c.optim.learning_rate = 2e-3
-    c.model.name = network
-    for key, value in NETWORKS[network].items():
-        c.model[key] = value
-    if network != "rangeformer":
-        c.loss.head_weights = (1.0, 1.0, 1.0, 1.0)  # main + 3 auxiliary heads
+    common.demo_network(c, network)
     if not range_aug:
         c.data.range_aug_probs = (0.0, 0.0, 0.0, 0.0)
     return common.short_run(c, steps, root)
@@ -68,11 +65,10 @@ def plot(rows, path: pathlib.Path) -> None:
     fig = Figure(figsize=(7, 3.6), dpi=100)
     ax = fig.add_subplot(1, 1, 1)
     labels = ["none", "RangeAug", "RangePost", "both"]
-    width = 0.25
-    for i, net in enumerate(NETWORKS):
-        r = rows[net]
+    width = 0.8 / len(rows)
+    for i, (net, r) in enumerate(rows.items()):
         vals = [r[False][0], r[True][0], r[False][1], r[True][1]]
-        ax.bar([x + (i - 1) * width for x in range(4)], vals, width, label=net)
+        ax.bar([x + (i - (len(rows) - 1) / 2) * width for x in range(4)], vals, width, label=net)
     ax.set_xticks(range(4), labels)
     ax.set_ylabel("val point mIoU (%)")
     ax.set_title("Demo-scale ablation (synthetic scenes, tiny variants)", fontsize=10)
@@ -85,17 +81,23 @@ def plot(rows, path: pathlib.Path) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=80, help="training steps per run")
+    p.add_argument("--networks", default=",".join(NETWORKS), help=f"some of {list(NETWORKS)}")
     p.add_argument("--plot", default=str(common.REPO / "docs" / "ablation.png"))
     args = p.parse_args(argv)
+    networks = [n for n in args.networks.split(",") if n]
+    bad = sorted(set(networks) - set(NETWORKS))
+    if bad:
+        p.error(f"unknown network(s) {bad}; known: {list(NETWORKS)}")
     rows: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         work, root = pathlib.Path(tmp), None
-        for net in NETWORKS:
+        for net in networks:
             rows[net] = {}
             for aug in (False, True):
                 rows[net][aug] = train_and_score(net, aug, args.steps, root, work)
                 root = root or work / f"{net}_{'aug' if aug else 'noaug'}" / "synthetic"
-    print(f"tiny variants, {args.steps} steps of batch 4 at 32x256 on the synthetic demo scenes;")
+    print(f"smallest variants, {args.steps} steps of batch 4 at 32x256 on the synthetic demo")
+    print("scenes;", end=" ")
     print("validation point mIoU (%) on the 4 demo validation scans, kNN in every column\n")
     print(
         "| network | none | RangeAug | RangePost | RangeAug + RangePost | train s (no aug / aug) |"

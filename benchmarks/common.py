@@ -35,6 +35,30 @@ import rangeformer_jax  # noqa: E402, F401
 OUT_DIR = REPO / "benchmarks" / "out"
 
 
+# The networks the demo-scale benchmarks (ablation, robustness) train, by the name their
+# tables show: the model settings over configs/demo.py:tiny. Each takes its smallest
+# variant (the classics have one size each; DarkNet53 is left out: 50M parameters without
+# downsampling the rows trains for hours on 2 CPU cores at the demo's 32x256).
+DEMO_NETWORKS: dict[str, dict[str, Any]] = {
+    "rangeformer": {},
+    "fidnet": {"name": "fidnet", "activation": "leaky_relu"},
+    "cenet": {"name": "cenet"},
+    "darknet21": {"name": "rangenet", "variant": "darknet21"},
+    "squeezeseg": {"name": "squeezeseg", "variant": "squeezeseg"},
+    "squeezesegV2": {"name": "squeezeseg", "variant": "squeezesegV2"},
+    "salsanext": {"name": "salsanext", "variant": "base"},
+}
+
+
+def demo_network(c, network: str):
+    """The demo config `c` with the network of :data:`DEMO_NETWORKS` named `network`; FIDNet
+    and CENet train their 3 auxiliary heads as their recipes do. Returns `c`."""
+    c.model.update(DEMO_NETWORKS[network])
+    if c.model.name in ("fidnet", "cenet"):
+        c.loss.head_weights = (1.0, 1.0, 1.0, 1.0)  # main + 3 auxiliary heads
+    return c
+
+
 def shared_data_root() -> pathlib.Path:
     """The folder of the real sample data: `$RANGEFORMER_SHARED_DATA`, else
     `<repo>/../shared/data` (holds `semantickitti/` and `nuscenes/`)."""

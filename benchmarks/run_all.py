@@ -320,32 +320,34 @@ BENCHES = (
     ),
     Bench(
         "ablation",
-        "RangeAug and RangePost on three networks, demo scale",
+        "RangeAug and RangePost on every network, demo scale",
         (),
-        ("--steps", "5"),
+        ("--steps", "5", "--networks", "fidnet,squeezeseg"),
         "A small-scale reproduction of the paper's augmentation and post-processing "
-        "ablations, labelled as such: the tiny RangeFormer, FIDNet and CENet trained on the "
-        "synthetic demo scenes with and without RangeAug, each scored with and without "
-        "RangePost (3 sub-clouds), kNN in all, by the one evaluator. The plot: "
-        "![ablation](docs/ablation.png)",
+        "ablations, labelled as such: the tiny RangeFormer, FIDNet and CENet and the classics "
+        "(RangeNet++'s DarkNet21, SqueezeSeg, SqueezeSegV2, SalsaNext; DarkNet53 left out "
+        "for its cost on this machine) trained on the synthetic demo scenes with and without "
+        "RangeAug, each scored with and without RangePost (3 sub-clouds), kNN in all, by the "
+        "one evaluator. The plot: ![ablation](docs/ablation.png)",
         "Paper (ablations, SemanticKITTI val): RangeAug and RangePost each help all three "
         "networks.",
     ),
     Bench(
         "robustness",
         "Robustness: RangeAug and corruption augmentation under Robo3D's corruptions, demo scale",
-        ("--seeds", "0", "--steps", "80"),
-        ("--seeds", "0", "--steps", "5"),
+        ("--steps", "80"),
+        ("--seeds", "0", "--steps", "5", "--networks", "squeezeseg"),
         "The paper's claim that RangeAug increases robustness (§3.2), at demo scale and "
         "labelled as such: the tiny RangeFormer on the synthetic demo scenes trained without "
         "RangeAug, with it, and with it plus Robo3D corruptions as augmentation "
-        "(data.corruptions), then scored by --mode=robustness's evaluation (all 8 "
-        "corruptions generated on the fly). The recorded run is "
-        "reduced to one seed and 80 steps for this shared 2-core machine; the full run is "
-        "`python benchmarks/robustness.py` (3 seeds, 270 steps). The paper-scale check needs "
-        "SemanticKITTI-C and a GPU. `train s` is wall time and includes the time the run's "
-        "processes were paused by other work on this shared machine: not a speed figure. "
-        "One seed shows no spread.",
+        "(data.corruptions), 3 seeds each, then scored by --mode=robustness's evaluation "
+        "(all 8 corruptions generated on the fly); then every other network trained the "
+        "RangeAug way once, scored the same way (Robo3D's table of range-view networks, at "
+        "demo scale). The recorded run is reduced to 80 steps for this shared 2-core "
+        "machine; the full run is `python benchmarks/robustness.py` (270 steps). The "
+        "paper-scale check needs SemanticKITTI-C and a GPU. `train s` is wall time and "
+        "includes the time the run's processes were paused by other work on this shared "
+        "machine: not a speed figure.",
         "Paper: RangeAug increases accuracy and robustness (§3.2; robustness not measured). "
         "Robo3D (SemanticKITTI-C): MinkUNet-18 mCE 100 %, mRR 81.9 %.",
     ),
