@@ -19,8 +19,10 @@ groups from --config (a data root that does not exist falls back to the training
 --split defaults to the validation split. Both print the settings they used. import makes
 a workdir of a FIDNet / CENet checkpoint (rangeformer_jax/released.py). export writes the
 workdir's forward as OUTPUT_DIR/model.onnx (--format=onnx: the onnx extra, checked in
-onnxruntime before it is written off) or model.jaxexport (--format=stablehlo), with a
-.json sidecar (rangeformer_jax/export.py).
+onnxruntime before it is written off) or model.jaxexport (--format=stablehlo), or the whole
+path from a scan's points to its labels as scan.jaxexport or scan.onnx (--format=
+stablehlo_scan / onnx_scan, scans of up to --points points), each with a .json sidecar
+(rangeformer_jax/export.py).
 
 Expected errors (a bad config value or key, a missing dataset or workdir) print one line
 on stderr and exit with status 2; --verbose (or RANGEFORMER_VERBOSE=1) shows the
@@ -45,7 +47,16 @@ flags.DEFINE_enum(
     "mode", "train", ["train", "eval", "predict", "import", "export", "robustness"], "What to do."
 )
 flags.DEFINE_string("output_dir", None, "predict: where the label files go; export: the files.")
-flags.DEFINE_enum("format", "onnx", ["onnx", "stablehlo"], "export: ONNX or jax.export StableHLO.")
+flags.DEFINE_enum(
+    "format",
+    "onnx",
+    ["onnx", "stablehlo", "stablehlo_scan", "onnx_scan"],
+    "export: ONNX or jax.export StableHLO of the forward, or the whole scan path (points to "
+    "labels) as either.",
+)
+flags.DEFINE_integer(
+    "points", None, "export --format=*_scan: the most points of a scan.", lower_bound=1
+)
 flags.DEFINE_integer(
     "batch", None, "export: a fixed batch size (default: ONNX dynamic, StableHLO 1).", lower_bound=1
 )
@@ -159,9 +170,17 @@ def run(f) -> int:
             raise app.UsageError("--mode=export needs --output_dir")
         from rangeformer_jax import export
 
-        path = export.export_workdir(
-            f.workdir, f.output_dir, f.format, batch=f.batch, opset=f.opset
-        )
+        if f.format in export.SCAN_FORMATS:  # the Predictor's device program, its settings
+            from rangeformer_jax import inference
+
+            predictor = inference.Predictor.from_workdir(f.workdir)
+            path = export.export_scan(
+                predictor, f.output_dir, f.format, num_points=f.points, opset=f.opset
+            )
+        else:
+            path = export.export_workdir(
+                f.workdir, f.output_dir, f.format, batch=f.batch, opset=f.opset
+            )
         print(f"{path}: {export.describe(path)}")
         return 0
     cli_keys = set(config_flags.get_override_values(FLAGS["config"]))

@@ -11,15 +11,21 @@ serialized StableHLO program (`jax.export`).
     fn = export.load_exported("rf.jaxexport")       # no model code needed
     out = fn(images)                                 # {"logits": [3, 64, 2048, C], ...}
 
-Both hold the network's forward from range images to per-pixel outputs, in float32, with
-the weights inside the file. What is left out is not a JAX program: the projection of a
-scan into range images and the post-processing (RangePost's sub-clouds, kNN / NLA, TTA,
-panoptic grouping) are numpy code in `data/` and `postprocess.py`, which a deployment
-runs on the host, as the range-view deployments do (RangeNet++'s, FRNet's). A JSON
-sidecar `<path>.json` records the input shape, the output names, the class names, that
-class 0 is the ignore class (mask its logit before the argmax, as `inference.Predictor`
-does) and, given the data config, how to build the input (projection, channel order,
-mean/std).
+    path = export.export_scan_program(predictor, "scan.jaxexport", num_points=131072)
+    scan = export.load_exported("scan.jaxexport")    # no model code needed
+    labels = scan(points)                            # (N, 4) points -> (N,) labels
+
+The first two hold the network's forward from range images to per-pixel outputs, in
+float32, with the weights inside the file: the projection of a scan into range images and
+the post-processing (RangePost's sub-clouds, kNN / NLA, TTA, panoptic grouping) are then
+the deployment's host code, as in the range-view deployments (RangeNet++'s, FRNet's). The
+third is the whole path of the `Predictor`'s device program (`inference_device.py`), from
+a scan's points, padded to a fixed bucket, to its semantic labels, everything but panoptic
+grouping inside, as a jax.export program (`export_scan_program`) or an ONNX model
+(`export_scan_onnx`). A JSON sidecar `<path>.json` records the input shape, the output
+names, the class names, that class 0 is the ignore class (mask its logit before the
+argmax, as `inference.Predictor` does) and, given the data config, how to build the input
+(projection, channel order, mean/std).
 
 ONNX (`export_onnx`, the `onnx` extra: jax2onnx and onnxruntime): the forward is traced
 with the plain forms of `models.numerics` (`numerics.plain_forms`: unchunked MatMul-Softmax
@@ -59,6 +65,19 @@ from rangeformer_jax.data.labels import IGNORE_ID
 from rangeformer_jax.models import cpu_kernels, numerics
 
 FORMAT = "rangeformer-jax-export/1"
+SCAN_FORMAT = "rangeformer-jax-scan/1"
+SCAN_ONNX_FORMAT = "rangeformer-jax-scan-onnx/1"
+# ScatterElements' reduction "min" (closest point wins) is opset 18's.
+SCAN_ONNX_OPSET = 18
+# Points onnxruntime may label differently from the jitted program on the check scan: its
+# Atan / Asin / Exp are not XLA's, so a point at a row's edge or a tie may move (a
+# fraction, not a count: the check scan grows with the bucket).
+SCAN_ONNX_MISMATCH = 1e-3
+# The `Predictor` options a scan program is compiled with (its sidecar's "settings").
+SCAN_SETTINGS = ("num_sub", "str_views", "postprocess", "knn_k", "knn_window", "knn_sigma",
+                 "knn_cutoff", "knn_rule", "nla_window", "tta_votes", "tta_seed",
+                 "tta_jitter_std", "tta_jitter_clip", "votes_per_batch", "point_bucket",
+                 "dtype")  # fmt: skip
 ONNX_FORMAT = "rangeformer-jax-onnx/1"
 # Opset 17 (LayerNormalization's): read by TensorRT 8.6 and later and onnxruntime 1.14 and
 # later; nothing in the networks needs a newer operator.
@@ -216,9 +235,10 @@ class ExportedForward:
         return self._call(*args[:-1], images)
 
 
-def load_exported(path: str | os.PathLike) -> Callable[..., dict[str, jax.Array]]:
-    """Reload a file written by `export_forward` (needs only jax, not this package's
-    model code): returns an `ExportedForward` callable."""
+def load_exported(path: str | os.PathLike) -> Callable[..., Any]:
+    """Reload a file written by `export_forward` or `export_scan_program` (needs only jax,
+    not this package's model code): an `ExportedForward` callable, or an `ExportedScan`
+    when its sidecar says it is the whole scan path."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: exported model not found")
@@ -230,7 +250,180 @@ def load_exported(path: str | os.PathLike) -> Callable[..., dict[str, jax.Array]
         ) from None
     meta_path = pathlib.Path(str(path) + ".json")
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
+    if meta is not None and meta.get("format") == SCAN_FORMAT:
+        return ExportedScan(exported, meta)
     return ExportedForward(exported, meta)
+
+
+# ------------------------------------------------------------------ the whole scan path
+
+
+def _scan_function(predictor, num_points: int | None, overrides: dict, model=None):
+    """(scan(points, n, ring) -> labels, the bucket N_max, the sidecar's entries) of the
+    `Predictor`'s device program with its weights and TTA transforms as constants;
+    `model`: the network to trace (default: the predictor's under `opts.dtype`)."""
+    from rangeformer_jax import inference_device as device
+
+    opts = predictor.options(**{**overrides, "path": "device"})
+    bucket = int(opts.point_bucket)
+    n_max = int(np.ceil(max(int(num_points or bucket), 1) / bucket) * bucket)
+    spec = predictor.device_spec(opts)
+    model = predictor.model_under(opts.dtype) if model is None else model
+    variables = {"params": jax.device_get(predictor.params),
+                 "batch_stats": jax.device_get(predictor.batch_stats)}  # fmt: skip
+    mats, shifts, moved = predictor.device_transforms(opts)
+
+    def forward(params, batch_stats, images):
+        return model.apply(variables, images, train=False)
+
+    def scan(points, n, ring):
+        return device.scan_to_labels(
+            forward, None, None, points, n, ring, mats, shifts, moved, spec
+        )
+
+    settings = opts.settings()
+    meta = {
+        "bucket": n_max,
+        "inputs": {"points": [n_max, 4], "n": [], "ring": [n_max]},
+        "outputs": {"labels": [n_max]},
+        "rows": predictor.rows,
+        "settings": {k: settings[k] for k in SCAN_SETTINGS},
+    }
+    return scan, n_max, meta
+
+
+def _scan_args(n_max: int) -> tuple:
+    return (
+        jax.ShapeDtypeStruct((n_max, 4), jnp.float32),
+        jax.ShapeDtypeStruct((), jnp.int32),
+        jax.ShapeDtypeStruct((n_max,), jnp.int32),
+    )
+
+
+def export_scan_program(
+    predictor,
+    path: str | os.PathLike,
+    num_points: int | None = None,
+    *,
+    platforms: Sequence[str] | None = None,
+    **overrides,
+) -> pathlib.Path:
+    """Serialize the whole path from a scan's points to its labels (the `Predictor`'s
+    device program, `inference_device.py`: projection, STR views and RangePost sub-clouds,
+    TTA votes, the forward, kNN / NLA, the votes' merge, the per-point gather) for scans of
+    up to `num_points` points (default: one `inference.point_bucket`; rounded up to a
+    multiple of it: the bucket N_max). The weights and the TTA transforms are constants
+    inside; the program is ``(points [N_max, 4] float32, n [] int32, ring [N_max] int32)
+    -> labels [N_max] int32`` (rows >= n padding, labelled 0; `ring` read only when the
+    model's rows are by ring). `overrides`: `Predictor` options (num_sub, postprocess,
+    tta_votes, ...). `<path>.json` records the bucket, the inputs, the settings and how
+    the points are projected. Returns the path written.
+
+    Panoptic grouping is not in the device program: the file holds the semantic labels.
+    """
+    scan, n_max, meta = _scan_function(predictor, num_points, overrides)
+    kw = {} if platforms is None else {"platforms": tuple(platforms)}
+    # Traced here with the pure-JAX forms, as every exported file must be (export_forward).
+    with cpu_kernels.disabled():
+        exported = jax.export.export(jax.jit(scan), **kw)(*_scan_args(n_max))
+    path = pathlib.Path(path)
+    _write_atomic(path, exported.serialize())
+    meta = {"format": SCAN_FORMAT, **meta, "platforms": list(exported.platforms)}
+    _write_metadata(path, meta, predictor.label_set.class_names, predictor.config.data)
+    return path
+
+
+def check_scan(n_max: int, data, seed: int = 0) -> tuple[np.ndarray, int]:
+    """(points [n_max, 4], n): a deterministic check scan of 0.9 n_max points spread over
+    the sensor's field of view (`data`: a config's data group), 1 to 60 m away."""
+    rng = np.random.default_rng(seed)
+    n = max(int(0.9 * n_max), 1)
+    az = rng.uniform(-np.pi, np.pi, n)
+    el = np.radians(rng.uniform(float(data.fov_down), float(data.fov_up), n))
+    r = rng.uniform(1.0, 60.0, n)
+    pts = np.zeros((n_max, 4), np.float32)
+    pts[:n, 0], pts[:n, 1] = r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az)
+    pts[:n, 2], pts[:n, 3] = r * np.sin(el), rng.uniform(0.0, 1.0, n)
+    return pts, n
+
+
+def export_scan_onnx(
+    predictor,
+    path: str | os.PathLike,
+    num_points: int | None = None,
+    *,
+    opset: int = SCAN_ONNX_OPSET,
+    check: bool = True,
+    **overrides,
+) -> pathlib.Path:
+    """The whole scan path of :func:`export_scan_program` as an ONNX model (inputs
+    ``points [N_max, 4]`` float32, ``n []`` int32, ``ring [N_max]`` int32; output
+    ``labels [N_max]`` int32), the network in float32 with the plain forms
+    (:func:`deployable`, as :func:`export_onnx`). Every operator of the path converts:
+    Atan / Asin for Eq. 1, ScatterElements with reduction "min" for closest-point-wins
+    (hence opset 18), TopK for kNN, Gather, ArgMax. `check`: onnxruntime labels
+    :func:`check_scan` as the jitted program of the same float32 network does, at most
+    :data:`SCAN_ONNX_MISMATCH` of the points differing (ExportError otherwise; the
+    fraction goes into the sidecar). Returns the path written."""
+    import onnx
+
+    _require_onnx()
+    model = deployable(predictor.model_under(None))
+    scan, n_max, meta = _scan_function(predictor, num_points, overrides, model)
+    proto = _traced_onnx(scan, _scan_args(n_max), ("points", "n", "ring"), ("labels",),
+                         opset, "rangeformer_jax_scan")  # fmt: skip
+    path = pathlib.Path(path)
+    _write_atomic(path, proto.SerializeToString())
+    meta = {"format": SCAN_ONNX_FORMAT, **meta, "opset": int(opset), "producer": _producer()}
+    if check:
+        pts, n = check_scan(n_max, predictor.config.data)
+        ring = np.zeros(n_max, np.int32)
+        with cpu_kernels.disabled():
+            want = np.asarray(jax.jit(scan)(pts, np.int32(n), ring))[:n]
+        session = onnx_session(path)
+        feed = {"points": pts, "n": np.asarray(n, np.int32), "ring": ring}
+        got = session.run(["labels"], feed)[0][:n]
+        mismatch = float(np.mean(got != want))
+        meta["check"] = {"points": n, "mismatch": mismatch, "tolerance": SCAN_ONNX_MISMATCH,
+                         "runtime": _ort_version()}  # fmt: skip
+        if not mismatch <= SCAN_ONNX_MISMATCH:
+            raise ExportError(
+                f"{path}: onnxruntime labels {mismatch:.2e} of the check scan's points "
+                f"differently from the jitted program (> {SCAN_ONNX_MISMATCH:g})"
+            )
+    onnx.checker.check_model(str(path))
+    _write_metadata(path, meta, predictor.label_set.class_names, predictor.config.data)
+    return path
+
+
+class ExportedScan:
+    """A reloaded scan program: `fn(points [N, >=4], ring=None) -> labels [N]` for any
+    N up to the bucket (padded here, as the `Predictor` pads)."""
+
+    def __init__(self, exported: jax.export.Exported, metadata: dict[str, Any]):
+        self.exported = exported
+        self.metadata = metadata
+        self.bucket = int(metadata["bucket"])
+        self._call = jax.jit(exported.call)
+
+    def __call__(self, points, ring=None) -> np.ndarray:
+        points = np.asarray(points, np.float32)
+        if points.ndim != 2 or points.shape[1] < 4:
+            raise ValueError(f"exported scan program: points must be (N, >=4), got {points.shape}")
+        n = points.shape[0]
+        if n > self.bucket:
+            raise ValueError(
+                f"exported scan program: {n} points, more than its bucket of {self.bucket} "
+                "(export again with a larger num_points)"
+            )
+        if self.metadata.get("rows") == "ring" and ring is None:
+            raise ValueError("exported scan program: its rows are by ring; pass each point's ring")
+        pts = np.zeros((self.bucket, 4), np.float32)
+        pts[:n] = points[:, :4]
+        rg = np.zeros(self.bucket, np.int32)
+        if ring is not None:
+            rg[:n] = np.asarray(ring, np.int64)
+        return np.asarray(self._call(pts, np.int32(n), rg))[:n]
 
 
 # ----------------------------------------------------------------------------- ONNX
@@ -279,10 +472,16 @@ def function_to_onnx(
     :data:`ONNX_INPUT` of `input_shape`, None for the dynamic batch axis "B"; outputs
     named `names`), traced by jax2onnx with the plain forms of `models.numerics` and
     without this package's CPU kernels."""
+    spec = tuple("B" if d is None else int(d) for d in input_shape)
+    return _traced_onnx(fn, [spec], [ONNX_INPUT], names, opset, model_name)
+
+
+def _traced_onnx(fn, inputs, input_names, output_names, opset: int, model_name: str):
+    """jax2onnx's `onnx.ModelProto` of `fn(*inputs)` (shapes, or ShapeDtypeStructs for
+    other dtypes than float32), traced with the plain forms and without our CPU kernels."""
     _require_onnx()
     from jax2onnx import to_onnx
 
-    spec = tuple("B" if d is None else int(d) for d in input_shape)
     # onnx_ir warns once per shape operand of a Reshape whose dtype it leaves unset (the
     # file is valid and runs, as export_onnx checks); quiet only while converting.
     serde = logging.getLogger("onnx_ir.serde")
@@ -291,8 +490,8 @@ def function_to_onnx(
     try:
         with cpu_kernels.disabled(), numerics.plain_forms():
             return to_onnx(
-                fn, [spec], model_name=model_name, opset=int(opset),
-                input_names=[ONNX_INPUT], output_names=list(names),
+                fn, list(inputs), model_name=model_name, opset=int(opset),
+                input_names=list(input_names), output_names=list(output_names),
             )  # fmt: skip
     except NotImplementedError as e:  # a JAX primitive without an ONNX conversion: name it
         raise ExportError(f"ONNX export: {e}") from e
@@ -405,7 +604,7 @@ def export_onnx(
         "dynamic_axes": {ONNX_INPUT: {"0": "B"}} if batch is None else {},
         "outputs": {k: shapes[k] for k in names},
         "opset": int(opset),
-        "producer": f"jax2onnx {importlib.metadata.version('jax2onnx')}, jax {jax.__version__}",
+        "producer": _producer(),
         "onnx_ir_version": int(proto.ir_version),
     }
     if check:
@@ -425,6 +624,10 @@ def export_onnx(
     return path
 
 
+def _producer() -> str:
+    return f"jax2onnx {importlib.metadata.version('jax2onnx')}, jax {jax.__version__}"
+
+
 def _ort_version() -> str:
     import onnxruntime
 
@@ -434,6 +637,24 @@ def _ort_version() -> str:
 # ----------------------------------------------------------------------------- workdirs
 
 FORMATS = ("onnx", "stablehlo")
+SCAN_FORMATS = ("stablehlo_scan", "onnx_scan")
+
+
+def export_scan(predictor, output_dir, fmt: str, *, num_points: int | None = None,
+                opset: int | None = None) -> pathlib.Path:  # fmt: skip
+    """OUTPUT_DIR/scan.jaxexport (`fmt` "stablehlo_scan": `export_scan_program`) or
+    OUTPUT_DIR/scan.onnx ("onnx_scan": `export_scan_onnx`, `opset` default
+    :data:`SCAN_ONNX_OPSET`) of a `Predictor` with its own settings, for scans of up to
+    `num_points` points. Returns the file written."""
+    if fmt not in SCAN_FORMATS:
+        raise ValueError(f"scan export format {fmt!r}: choose one of {SCAN_FORMATS}")
+    if num_points is not None and num_points < 1:
+        raise ValueError(f"export num_points must be >= 1, got {num_points}")
+    out = pathlib.Path(output_dir)
+    if fmt == "onnx_scan":
+        opset = SCAN_ONNX_OPSET if opset is None else opset
+        return export_scan_onnx(predictor, out / "scan.onnx", num_points, opset=opset)
+    return export_scan_program(predictor, out / "scan.jaxexport", num_points)
 
 
 def export_workdir(
@@ -442,10 +663,10 @@ def export_workdir(
 ) -> pathlib.Path:  # fmt: skip
     """Export a training workdir's model (`step` as `checkpoint.restore_variables` takes
     it) to OUTPUT_DIR/model.onnx (`fmt` "onnx": dynamic batch unless `batch`, `opset`
-    default :data:`ONNX_OPSET`) or
-    OUTPUT_DIR/model.jaxexport ("stablehlo": batch `batch`, default 1), each with its
-    `.json` sidecar. The input images are those the model was trained on (the workdir's
-    data group: H x W / STR views, its normalisation). Returns the file written."""
+    default :data:`ONNX_OPSET`), OUTPUT_DIR/model.jaxexport ("stablehlo": batch `batch`,
+    default 1), each with its `.json` sidecar (the scan path: `export_scan`). The input
+    images are those the model was trained on (the workdir's data group: H x W / STR
+    views, its normalisation). Returns the file written."""
     from rangeformer_jax import checkpoint, models
     from rangeformer_jax.data import datasets
 
@@ -453,6 +674,8 @@ def export_workdir(
         raise ValueError(f"export format {fmt!r}: choose one of {FORMATS}")
     if batch is not None and batch < 1:
         raise ValueError(f"export batch must be >= 1, got {batch}")
+    if fmt in SCAN_FORMATS:
+        raise ValueError(f"export format {fmt!r} is the scan path's: use export_scan")
     variables, cfg, _ = checkpoint.restore_variables(workdir, step)
     model = models.build(cfg.model)
     image = models.input_shape(cfg.data)[1:]
@@ -472,6 +695,18 @@ def describe(path: str | os.PathLike) -> str:
     the opset and onnxruntime's check."""
     meta = json.loads(pathlib.Path(str(path) + ".json").read_text())
     dims = lambda shape: "x".join(str(d) for d in shape)  # noqa: E731
+    if meta["format"] in (SCAN_FORMAT, SCAN_ONNX_FORMAT):
+        st = meta["settings"]
+        kind = "jax.export" if meta["format"] == SCAN_FORMAT else f"ONNX opset {meta['opset']}"
+        line = (f"{kind} scan program: up to {meta['bucket']} points (x, y, z, intensity) "
+                f"in, labels out; rows by {meta['rows']}, {st['num_sub']} sub-cloud(s), "
+                f"{st['str_views']} STR view(s), {st['tta_votes']} vote(s), "
+                f"{st['postprocess']} post-processing")  # fmt: skip
+        if "check" in meta:
+            c = meta["check"]
+            line += (f"; {c['runtime']} on a {c['points']}-point check scan: "
+                     f"{c['mismatch']:.1e} of its labels not the jitted program's")  # fmt: skip
+        return line
     outs = ", ".join(f"{k} {dims(v)}" for k, v in meta["outputs"].items())
     if meta["format"] != ONNX_FORMAT:
         return f"jax.export, input {dims(meta['input_shape'])}, outputs {outs}"

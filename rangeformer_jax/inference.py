@@ -341,12 +341,15 @@ class Predictor:
         policy = model_options.resolve_policy(dtype) if dtype is not None else None
         key = (policy, model_options.check_cpu_fusion(cpu_fusion))
         if key not in self._forwards:
-            model = self.model
-            if policy is not None:
-                compute, operands = model_options.POLICIES[policy]
-                model = model.clone(dtype=compute, matmul_dtype=operands)
-            self._forwards[key] = models.make_forward(model, key[1])
+            self._forwards[key] = models.make_forward(self.model_under(dtype), key[1])
         return self._forwards[key]
+
+    def model_under(self, dtype: str | None):
+        """The model under compute-dtype policy `dtype` (None: the predictor's own)."""
+        if dtype is None:
+            return self.model
+        compute, operands = model_options.POLICIES[model_options.resolve_policy(dtype)]
+        return self.model.clone(dtype=compute, matmul_dtype=operands)
 
     def onnx_forward(self, image_shape: tuple[int, int, int]):
         """``images -> outputs`` of the onnxruntime backend for images [B, *image_shape]:
@@ -554,10 +557,7 @@ class Predictor:
         policy = model_options.resolve_policy(opts.dtype) if opts.dtype is not None else None
         key = ("device", spec, policy, model_options.check_cpu_fusion(opts.cpu_fusion))
         if key not in self._forwards:
-            model = self.model
-            if policy is not None:
-                compute, operands = model_options.POLICIES[policy]
-                model = model.clone(dtype=compute, matmul_dtype=operands)
+            model = self.model_under(opts.dtype)
             self._forwards[key] = device.build_program(model, spec, key[3])
         return self._forwards[key]
 

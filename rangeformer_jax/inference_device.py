@@ -25,6 +25,11 @@ fixed-shape array programs:
     offset nearest the centre), the votes' average (`Predictor._vote`), the fallback
     class of the points no view holds.
 Panoptic grouping is not part of the program (`Predictor` raises for it on this path).
+The program serializes whole (`export.export_scan_program`) and converts to ONNX
+(`export.export_scan_onnx`): every operation has an ONNX form, and the two places where
+onnxruntime would differ are written so that it does not (the column's atan2 at a zero
+coordinate, `_atan2`, and u from the coordinates before a Where that can drop a zero's
+sign).
 
 Equal to the numpy path: every float32 operation is the reference's, in its order; two
 things XLA would change are pinned. XLA contracts a product feeding a sum into one fused
@@ -109,6 +114,16 @@ def transform(points, mat, shift):
     return jnp.stack(cols + [points[:, 3]], axis=1)
 
 
+def _atan2(y, x):
+    """numpy's arctan2, signed zeros included: at y = +-0 it is +-pi for x < 0 or x = -0
+    and +-0 otherwise. XLA's atan2 computes that itself; ONNX's (export_scan_onnx) drops
+    the sign of a zero, so at y = 0 it is set here from the signs 1 / y and 1 / x carry."""
+    neg_x = (x < 0) | ((x == 0) & (jnp.float32(1) / x < 0))
+    on_axis = jnp.where(neg_x, jnp.float32(np.pi), jnp.float32(0))
+    on_axis = jnp.where(jnp.float32(1) / y < 0, -on_axis, on_axis)
+    return jnp.where(y == 0, on_axis, jnp.arctan2(y, x))
+
+
 def project(points, n, ring, spec: Spec) -> dict:
     """The evaluation record of one scan's points (N_max, 4), as `pipeline.eval_record`
     builds it: range_image [V,H,W',6] (normalised), range [V,H,W'], proj_idx [V,H,W']
@@ -122,9 +137,11 @@ def project(points, n, ring, spec: Spec) -> dict:
     depth = jnp.sqrt(_exact(x * x) + _exact(y * y) + _exact(z * z))
     valid = jnp.isfinite(depth + intensity) & (depth > 0) & (idx < n)
     depth = jnp.where(valid, depth, 0.0)
+    # u from the coordinates as given: an invalid point's u is never read, and onnxruntime
+    # may drop a zero's sign in a Where (the ONNX export of this program)
+    u = _div(_atan2(y, x), jnp.float32(-np.pi)) + jnp.float32(1)
+    u = jnp.clip((u * jnp.float32(0.5 * w)).astype(jnp.int32), 0, w - 1)
     x, y, z = (jnp.where(valid, c, 0.0) for c in (x, y, z))
-    u = _div(jnp.arctan2(y, x), jnp.float32(-np.pi)) + jnp.float32(1)
-    u = jnp.minimum((u * jnp.float32(0.5 * w)).astype(jnp.int32), w - 1)
     if spec.rows_by_ring:
         v = (h - 1 - ring).astype(jnp.int32)
     else:

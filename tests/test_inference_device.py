@@ -11,13 +11,16 @@ through the same `model.apply`, so the stitching is tested without a second netw
 
 from __future__ import annotations
 
+import json
+import pathlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from configs import nuscenes as nuscenes_config
-from rangeformer_jax import inference
+from rangeformer_jax import export, inference
 from rangeformer_jax import inference_device as device
 from rangeformer_jax.data import datasets, pipeline
 from rangeformer_jax.data import nuscenes as nu
@@ -145,6 +148,42 @@ def test_stream_yields_each_scans_device_labels(predictor, scans):
         for lab in predictor.stream([scans[1], scans[1][:, :3]]):
             out.append(lab)
     assert len(out) == 1
+
+
+def test_the_exported_scan_program_labels_as_the_predictor(predictor, scans, trained_run, tmp_path):
+    """The whole path serialized (`export.export_scan_program`: points in, labels out, a
+    bucket of 8192 points) and reloaded labels the edge scan as the numpy path does; a scan
+    over its bucket is refused by name; the workdir's settings give the config's bucket."""
+    opts = dict(postprocess="knn", point_bucket=8192)
+    path = export.export_scan_program(predictor, tmp_path / "scan.jaxexport", 7000, **opts)
+    meta = json.loads(pathlib.Path(f"{path}.json").read_text())
+    assert meta["bucket"] == 8192 and meta["inputs"]["points"] == [8192, 4]
+    assert meta["settings"]["postprocess"] == "knn" and meta["rows"] == "elevation"
+    scan = export.load_exported(path)
+    edge = scans[-1]
+    np.testing.assert_array_equal(scan(edge), predictor(edge, **opts))
+    with pytest.raises(ValueError, match="bucket of 8192"):
+        scan(np.zeros((8193, 4), np.float32))
+    whole = inference.Predictor.from_workdir(trained_run[1])
+    out = export.export_scan(whole, tmp_path / "w", "stablehlo_scan", num_points=10)
+    assert out.name == "scan.jaxexport"
+    assert export.describe(out).startswith("jax.export scan program: up to 16384 points")
+
+
+def test_the_scan_path_in_onnx_labels_as_the_predictor(predictor, scans, tmp_path):
+    """The whole path as ONNX (`export.export_scan_onnx`) in onnxruntime: its own check
+    passes and the edge scan (NaN, duplicates, the origin) gets the numpy path's labels."""
+    pytest.importorskip("jax2onnx", reason="the onnx extra is not installed")
+    opts = dict(postprocess="knn", point_bucket=8192)
+    path = export.export_scan_onnx(predictor, tmp_path / "scan.onnx", 7000, **opts)
+    meta = json.loads(pathlib.Path(f"{path}.json").read_text())
+    assert meta["opset"] == export.SCAN_ONNX_OPSET and meta["check"]["mismatch"] <= 1e-3
+    edge = scans[-1]
+    pts, ring = device.pad_inputs(edge, None, 8192)
+    feed = {"points": pts, "n": np.asarray(len(edge), np.int32), "ring": ring}
+    got = export.onnx_session(path).run(["labels"], feed)[0][: len(edge)]
+    np.testing.assert_array_equal(got, predictor(edge, **opts))
+    assert export.describe(path).startswith("ONNX opset 18 scan program: up to 8192 points")
 
 
 def test_device_path_refuses_what_it_does_not_do(predictor, scans):

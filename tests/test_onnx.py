@@ -191,7 +191,8 @@ def test_export_mode_writes_checked_onnx_and_stablehlo_files(real_images, tmp_pa
     workdir = tmp_path / "work"
     checkpoint.write_workdir(workdir, v, cfg)  # as --mode=import writes one
     out = tmp_path / "out"
-    args = dict(mode="export", workdir=str(workdir), output_dir=str(out), batch=None, opset=None)
+    args = dict(mode="export", workdir=str(workdir), output_dir=str(out), batch=None, opset=None,
+                points=None)  # fmt: skip
     assert launch.run(types.SimpleNamespace(format="onnx", **args)) == 0
     assert "ONNX opset 17, input images Bx32x64x6" in capsys.readouterr().out
     meta = json.loads((out / "model.onnx.json").read_text())
@@ -200,5 +201,9 @@ def test_export_mode_writes_checked_onnx_and_stablehlo_files(real_images, tmp_pa
     hlo = export.load_exported(out / "model.jaxexport")(real_images)["logits"]
     ort = export.run_onnx(export.onnx_session(out / "model.onnx"), real_images)
     assert export.onnx_difference(ort, {"logits": hlo}) <= export.ONNX_TOLERANCE
+    # the whole scan path, points to labels, checked in onnxruntime by the command
+    assert launch.run(types.SimpleNamespace(format="onnx_scan", **{**args, "points": 3000})) == 0
+    assert "ONNX opset 18 scan program: up to 16384 points" in capsys.readouterr().out
+    assert json.loads((out / "scan.onnx.json").read_text())["check"]["mismatch"] <= 1e-3
     with pytest.raises(ValueError, match="export format 'tflite'"):
         export.export_workdir(workdir, out, "tflite")
