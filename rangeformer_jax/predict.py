@@ -5,8 +5,9 @@ files, and record how (OUT/settings.json, OUT/failures.txt).
     failures = predict.predict_files(config, "/tmp/kitti", "/data/my_scans/*.bin", "/tmp/labels")
 
 Each scan goes through `inference.Predictor.predict`, the path eval and the notebook
-take. Several processes split the scans (`distributed.shard`); each writes the files of
-its own scans and process 0 the run's records, after the gather.
+take (numpy or device, `inference.path`); a thread reads scan k+1 while scan k is
+labelled (`_read_ahead`). Several processes split the scans (`distributed.shard`); each
+writes the files of its own scans and process 0 the run's records, after the gather.
 """
 
 from __future__ import annotations
@@ -14,8 +15,10 @@ from __future__ import annotations
 import json
 import logging
 import pathlib
+import queue
 import sys
-from collections.abc import Collection
+import threading
+from collections.abc import Callable, Collection, Iterable, Iterator
 
 import numpy as np
 
@@ -37,14 +40,54 @@ from rangeformer_jax.inference import Predictor
 log = logging.getLogger("rangeformer_jax")
 
 
-def _predict_scan(predictor: Predictor, ds, rec):
-    """(points, ring, semantic, instance, fit) of one scan to predict; an empty sweep gets
-    an empty prediction (the benchmark servers check that every scan has a file)."""
+def _read_ahead(items: Iterable, read: Callable) -> Iterator[tuple]:
+    """(item, read(item), None) or (item, None, the exception it raised) for each item, in
+    order, with the next item read in a thread while the caller works on this one (file
+    reads and decoding release the GIL: they overlap the labelling of the scan before)."""
+    done: queue.Queue = queue.Queue(maxsize=1)
+    stop = threading.Event()
+
+    def produce():
+        for item in items:
+            try:
+                got = (item, read(item), None)
+            except BaseException as e:  # noqa: BLE001 - handed to the caller, who reports it
+                got = (item, None, e)
+            while not stop.is_set():
+                try:
+                    done.put(got, timeout=0.1)
+                    break
+                except queue.Full:
+                    continue
+            if stop.is_set():
+                return
+        done.put(None)
+
+    thread = threading.Thread(target=produce, name="predict-read-ahead", daemon=True)
+    thread.start()
+    try:
+        while (got := done.get()) is not None:
+            yield got
+    finally:
+        stop.set()
+
+
+def _read_scan(ds, rec):
+    """(points, ring) of one scan to predict, None for an empty sweep."""
     if storage.size(rec.scan_path) == 0:
+        return None
+    return ds.read_points(rec)
+
+
+def _predict_scan(predictor: Predictor, rec, read):
+    """(points, ring, semantic, instance, fit) of one scan to predict from what
+    `_read_scan` read; an empty sweep gets an empty prediction (the benchmark servers check
+    that every scan has a file)."""
+    if read is None:
         log.warning("%s: empty scan; writing an empty prediction", rec.scan_path)
         inst = np.zeros(0, np.int32) if predictor.panoptic else None
         return np.zeros((0, 4), np.float32), None, np.zeros(0, np.int32), inst, None
-    pts, ring = ds.read_points(rec)
+    pts, ring = read
     res = predictor.predict(pts, source=str(rec.scan_path), ring=ring)
     return pts, ring, res.labels, res.instance, res.fit
 
@@ -84,10 +127,12 @@ def predict_workdir(
     found: list[tuple[int, str | None, dict | None]] = []  # (scan, failure, fit)
     mine = distributed.shard(records)  # each scan in exactly one process
     bar = progress_bar(len(mine), f"predict {name}", cfg)
-    for i, rec in mine:
+    for (i, rec), read, error in _read_ahead(mine, lambda item: _read_scan(ds, item[1])):
         bar.update(1)
         try:
-            pts, ring, sem, inst, fit = _predict_scan(predictor, ds, rec)
+            if error is not None:
+                raise error
+            pts, ring, sem, inst, fit = _predict_scan(predictor, rec, read)
         except (pipeline.DataError, ValueError, OSError) as e:
             found.append((i, report_failure(rec.scan_path, e), None))
             continue
@@ -179,11 +224,18 @@ def predict_files(
     found: list[tuple[int, str | None, dict | None]] = []  # (file, failure, fit)
     mine = distributed.shard(files)  # each file in exactly one process
     bar = progress_bar(len(mine), "predict", cfg)
-    for i, path in mine:
+    scale = sensors.intensity_scale(cfg.data, None)
+
+    def read(item):
+        path = item[1]
+        return read_point_file(path, scale), read_ring(path) if predictor.rows == "ring" else None
+
+    for (i, path), got, error in _read_ahead(mine, read):
         bar.update(1)
         try:
-            points = read_point_file(path, sensors.intensity_scale(cfg.data, None))
-            ring = read_ring(path) if predictor.rows == "ring" else None
+            if error is not None:
+                raise error
+            points, ring = got
             res = predictor.predict(points, source=str(path), ring=ring)
         except (pipeline.DataError, ValueError, OSError) as e:
             found.append((i, report_failure(path, e), None))

@@ -445,3 +445,35 @@ def test_an_explicit_tta_votes_wins_in_every_mode_and_says_so(trained, tmp_path,
     c.inference.tta_votes = None
     unset = inference.Predictor.from_workdir(workdir, config=commands.resolve_config(c, workdir))
     assert unset.defaults.tta_votes == 1
+
+
+def test_predict_reads_the_next_scan_while_this_one_is_labelled():
+    """`predict._read_ahead`: items in order, a read's exception handed over in its place
+    (the scan is reported, the next still read), and scan k+1 read before the caller is
+    done with scan k (the consumer waits for the read of the next item; without read-ahead
+    it would wait in vain)."""
+    import threading
+
+    started = {k: threading.Event() for k in range(4)}
+
+    def read(k):
+        started[k].set()
+        if k == 2:
+            raise OSError("unreadable")
+        return k * 10
+
+    got = []
+    for k, value, error in predict._read_ahead(range(4), read):
+        if k < 3:
+            assert started[k + 1].wait(timeout=10), f"item {k + 1} not read ahead"
+        got.append((k, value, type(error).__name__ if error else None))
+    assert got == [(0, 0, None), (1, 10, None), (2, None, "OSError"), (3, 30, None)]
+    # a consumer that stops early leaves no thread waiting
+    for _ in predict._read_ahead(range(100), lambda k: k):
+        break
+    alive = lambda: [t for t in threading.enumerate() if t.name == "predict-read-ahead"]  # noqa: E731
+    for _ in range(100):
+        if not alive():
+            break
+        threading.Event().wait(0.05)
+    assert not alive()
