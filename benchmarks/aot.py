@@ -17,6 +17,10 @@ slice this script lowers, with the shardings of a real run, and compiles:
 * ``infer``: the inference forward of one scan as `inference.Predictor` runs it
   (`models.make_forward`): V = num_sub x str_views RangePost images stacked on the batch
   axis, on one chip;
+* ``scan``: the whole path of one scan from points to labels, the `Predictor`'s device
+  program (`inference_device.build_program`: Eq. 1 projection into the V views, the
+  forward, kNN, the per-point gather) for a bucket of :data:`SCAN_POINTS` points, one
+  TTA vote, the config's inference settings, on one chip;
 
 for RangeFormer and for every other network in `models.NETWORKS` (FIDNet, CENet), each
 compile in its own process (the CUDA one in the plugin's environment). Per compile:
@@ -120,6 +124,9 @@ TPU_ENV = {
 # for around 32 hours").
 EPOCHS, TRAIN_SCANS, PAPER_BATCH, PAPER_HOURS = 60, 19130, 32, 32.0
 PAPER_MS_PER_SCAN = {"full": 37.0, "STR": 32.0}  # paper: inference per scan on a GPU
+# The point bucket of a SemanticKITTI scan (about 124k points) at inference.point_bucket.
+SCAN_POINTS = 131072
+ONE_CHIP_MODES = ("infer", "scan")
 # Custom calls that run on the host CPU only; none may appear in a TPU or GPU program.
 CPU_ONLY_CALLS = re.compile(r"rangeformer_|cpu_callback|xla_python_cpu|host_callback")
 OUT = common.OUT_DIR / "aot"
@@ -132,7 +139,7 @@ class Job:
     chips: int
     network: str  # models.NETWORKS entry
     setting: str  # "full" (configs/kitti.py) | "STR" (configs/kitti_str.py)
-    mode: str  # "train" | "infer"
+    mode: str  # "train" | "infer" | "scan"
     quick: bool = False
     preset: str = "base"  # of configs/kitti.py (test: the CPU-scale loss and float32)
 
@@ -212,12 +219,15 @@ def lower(job: Job, c, mesh):
     shardings = jax.tree.map(lambda _: replicated, abstract)
     spec = lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
     h, w = c.data.height, c.data.width // c.data.str_views
+    params = jax.tree.map(lambda a: spec(a, replicated), abstract.params)
+    stats = jax.tree.map(lambda a: spec(a, replicated), abstract.batch_stats)
     if job.mode == "infer":  # one scan's V = num_sub x str_views stacked views
         views = int(c.inference.num_sub) * int(c.data.str_views)
-        params = jax.tree.map(lambda a: spec(a, replicated), abstract.params)
-        stats = jax.tree.map(lambda a: spec(a, replicated), abstract.batch_stats)
         images = jax.ShapeDtypeStruct((views, h, w, 6), np.float32, sharding=replicated)
         return models.make_forward(model).lower(params, stats, images), views
+    if job.mode == "scan":
+        program, args = scan_program(c, model, replicated)
+        return program.lower(params, stats, *args), 1
     state = jax.tree.map(spec, abstract, shardings)
     step = train.make_train_step(c, model, tx, mesh, shardings)
     per_batch = NamedSharding(mesh, P(train.DATA_AXIS))
@@ -227,6 +237,33 @@ def lower(job: Job, c, mesh):
         "label": jax.ShapeDtypeStruct((b, h, w), np.int32, sharding=per_batch),
     }
     return step.lower(state, batch), b
+
+
+def scan_program(c, model, sharding):
+    """(the jitted device program, its abstract point inputs) of one scan of config `c`:
+    a bucket of SCAN_POINTS points, one vote, `c.inference`'s views and kNN settings."""
+    import jax
+    import numpy as np
+
+    from rangeformer_jax import inference_device as device
+    from rangeformer_jax.data import datasets
+
+    d, inf = c.data, c.inference
+    mean, std = datasets.normalization(d)
+    spec = device.Spec(
+        height=int(d.height), width=int(d.width), fov_up=float(d.fov_up),
+        fov_down=float(d.fov_down), rows_by_ring=datasets.rows(d) == "ring",
+        mean=tuple(map(float, mean)), std=tuple(map(float, std)),
+        num_classes=int(c.model.num_classes), num_sub=int(inf.num_sub),
+        str_views=int(d.str_views), postprocess=str(inf.postprocess), knn_k=int(inf.knn_k),
+        knn_window=int(inf.knn_window), knn_sigma=float(inf.knn_sigma),
+        knn_cutoff=float(inf.knn_cutoff), knn_rule=str(inf.knn_rule),
+    )  # fmt: skip
+    a = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=sharding)  # noqa: E731
+    n = SCAN_POINTS
+    args = (a((n, 4), np.float32), a((), np.int32), a((n,), np.int32),
+            a((1, 3, 3), np.float32), a((1, 3), np.float32), a((1,), np.bool_))  # fmt: skip
+    return device.build_program(model, spec), args
 
 
 def custom_calls(hlo_text: str) -> list[str]:
@@ -246,7 +283,8 @@ def compile_job(job: Job) -> dict:
 
     c = config_for(job)
     devs = devices(job)
-    mesh = Mesh(np.asarray(devs[: 1 if job.mode == "infer" else job.chips]), (train.DATA_AXIS,))
+    one = job.mode in ONE_CHIP_MODES
+    mesh = Mesh(np.asarray(devs[: 1 if one else job.chips]), (train.DATA_AXIS,))
     t0 = time.perf_counter()
     lowered, batch = lower(job, c, mesh)
     calls = custom_calls(lowered.as_text())
@@ -267,13 +305,15 @@ def compile_job(job: Job) -> dict:
     cost, cost_of = _cost(compiled), "compiled"
     if not cost.get("flops"):
         cost, cost_of = _cost(lowered), "lowered"
+    if not cost.get("flops") and one:
+        cost, cost_of = host_cost(job, c), "host CPU compile"
     h, w = c.data.height, c.data.width // c.data.str_views
     return {
         **dataclasses.asdict(job),
         "device_kind": devs[0].device_kind,
         "image": f"{h}x{w}",
         "variant": c.model.variant,
-        "batch": batch,  # global batch (train) or stacked views (infer)
+        "batch": batch,  # global batch (train), stacked views (infer) or 1 scan (scan)
         "batch_per_chip": batch // len(mesh.devices.flat),
         "dtype": c.model.dtype,
         "remat": bool(c.model.remat),
@@ -294,7 +334,26 @@ def compile_job(job: Job) -> dict:
     }
 
 
+def host_cost(job: Job, c) -> dict:
+    """XLA's cost analysis of ``job``'s one-chip program compiled for this host's CPU, with
+    the plain forms (no CPU kernels, unchunked attention, so that no loop hides its
+    iterations): the stand-in where the deviceless GPU compile reports none. It counts the
+    CPU's fusion, not the GPU's: a projection, not the GPU program's own figures."""
+    import jax
+    import numpy as np
+    from jax.sharding import Mesh
+
+    from rangeformer_jax import train
+    from rangeformer_jax.models import cpu_kernels, numerics
+
+    mesh = Mesh(np.asarray(jax.devices("cpu")[:1]), (train.DATA_AXIS,))
+    with cpu_kernels.disabled(), numerics.plain_forms():
+        return _cost(lower(job, c, mesh)[0].compile())
+
+
 def batch_per_chip(job: Job) -> int:
+    if job.mode == "scan":
+        return 1
     if job.mode == "infer":
         return 3 * (5 if job.setting == "STR" else 1)  # inference.num_sub x str_views
     return (4 if job.quick else PAPER_BATCH) // job.chips
@@ -390,7 +449,7 @@ def plan(targets, chips, networks, settings, modes, quick) -> list[Job]:
             for setting in settings:
                 for n in sorted(chips, key=lambda n: (CHIP_COUNTS + (n,)).index(n)):
                     for target in targets:
-                        one = mode == "infer" or target == "h100"
+                        one = mode in ONE_CHIP_MODES or target == "h100"
                         if one and n != rank[0]:
                             continue  # inference: one scan on one chip; one H100
                         jobs.append(Job(target, 1 if one else n, network, setting, mode, quick))
@@ -501,6 +560,7 @@ def _costed(results, target, n, network, setting):
 def report(results: list[dict], skipped: list[Job], notes: list[str]) -> str:
     train = [r for r in results if r["mode"] == "train"]
     infer = [r for r in results if r["mode"] == "infer"]
+    scan = [r for r in results if r["mode"] == "scan"]
     lines = [*notes, ""]
     if train:
         lines += ["Train step (global batch split over the chips):", "", TABLE_HEAD]
@@ -510,6 +570,11 @@ def report(results: list[dict], skipped: list[Job], notes: list[str]) -> str:
         lines += ["Inference forward of one scan (V stacked RangePost views, one chip):", ""]
         lines += [TABLE_HEAD.replace("batch/chip", "views"), _sep()]
         lines += [row(r) for r in infer] + [""]
+    if scan:
+        lines += ["The whole scan path, points to labels (projection, views, forward, kNN, "
+                  f"gather), one scan of {SCAN_POINTS} points, one chip:", ""]  # fmt: skip
+        lines += [TABLE_HEAD.replace("batch/chip", "scans"), _sep()]
+        lines += [row(r) for r in scan] + [""]
     leaks = [
         f"{Job(*(r[k] for k in JOB_KEYS)).key()}: {r['cpu_only_calls']}"
         for r in results
@@ -570,7 +635,7 @@ def parse(argv):
     # (rangenet, squeezeseg, salsanext) have their own variant names
     ap.add_argument("--networks", default="rangeformer,fidnet,cenet")
     ap.add_argument("--settings", default="full,STR", help="full (kitti.py), STR (kitti_str.py)")
-    ap.add_argument("--modes", default="train,infer")
+    ap.add_argument("--modes", default="train,infer,scan")
     ap.add_argument("--quick", action="store_true", help="test variant, 16x256 images, batch 4")
     ap.add_argument("--budget-s", type=float, default=3000.0, help="start no compile after")
     ap.add_argument("--timeout-s", type=float, default=1800.0, help="per compile")
@@ -590,7 +655,7 @@ def parse(argv):
         a.chips = _csv(a.chips, (1, 4, 8), int)
         a.networks = _csv(a.networks, models.NETWORKS)
         a.settings = _csv(a.settings, ("full", "STR"))
-        a.modes = _csv(a.modes, ("train", "infer"))
+        a.modes = _csv(a.modes, ("train", "infer", "scan"))
     except argparse.ArgumentTypeError as e:
         ap.error(str(e))
     return a
