@@ -319,7 +319,8 @@ def export_scan_program(
     tta_votes, ...). `<path>.json` records the bucket, the inputs, the settings and how
     the points are projected. Returns the path written.
 
-    Panoptic grouping is not in the device program: the file holds the semantic labels.
+    The file holds the semantic labels; the device program's panoptic grouping (a
+    `Predictor` option there) is not exported.
     """
     scan, n_max, meta = _scan_function(predictor, num_points, overrides)
     kw = {} if platforms is None else {"platforms": tuple(platforms)}

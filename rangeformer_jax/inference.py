@@ -27,8 +27,8 @@ export.onnx_model, the onnx extra), equal within 1e-4 (tests/test_onnx.py).
 
 With path="device" (`inference_device.py`) the whole of the above, from the padded points
 to the labels, is one jitted program compiled once per point bucket, equal to this
-module's numpy stages label for label (that module's docstring says how); it has no
-record, no panoptic grouping and no onnxruntime backend.
+module's numpy stages label for label, panoptic grouping included (that module's
+docstring says how); it has no record and no onnxruntime backend.
 
 Decisions where the paper is silent:
   * The ignore class 0 is never predicted (its logit is masked). Points no view holds
@@ -484,12 +484,10 @@ class Predictor:
                     "path='device' gives labels, not the record that pixel scores need: "
                     "predict with ground truth on path='numpy'"
                 )
-            if group_instances is None and self.panoptic or group_instances:
-                raise ValueError(
-                    "path='device' does not group instances: panoptic predictions run on "
-                    "path='numpy' (or pass group_instances=False)"
-                )
-            return self._predict_device(points, ring, opts, want_proba, fit)
+            group = self.panoptic if group_instances is None else bool(group_instances)
+            if group and not self.panoptic:
+                raise ValueError("group_instances: the model has no panoptic head")
+            return self._predict_device(points, ring, opts, want_proba, fit, group)
         t0 = time.perf_counter()
         records = self.rasterize(points, opts, semantic, instance, ring)
         t1 = time.perf_counter()
@@ -531,8 +529,11 @@ class Predictor:
 
     # ------------------------------------------------------------------ device path
 
-    def device_spec(self, opts: Options, want_proba: bool = False) -> device.Spec:
-        """The static description of the device program for `opts`."""
+    def device_spec(
+        self, opts: Options, want_proba: bool = False, group: bool = False
+    ) -> device.Spec:
+        """The static description of the device program for `opts` (`group`: with the
+        panoptic grouping)."""
         d = self.config.data
         mean, std = datasets.normalization(d)
         freq = np.asarray(self.label_set.frequencies, np.float64).copy()
@@ -548,12 +549,13 @@ class Predictor:
             knn_rule=opts.knn_rule, nla_window=int(opts.nla_window),
             votes=int(opts.tta_votes), votes_per_batch=int(opts.votes_per_batch),
             fallback_class=int(np.argmax(freq)), want_proba=bool(want_proba),
+            thing_ids=tuple(int(c) for c in self.label_set.thing_ids) if group else (),
         )  # fmt: skip
 
-    def device_program(self, opts: Options, want_proba: bool = False):
+    def device_program(self, opts: Options, want_proba: bool = False, group: bool = False):
         """The jitted scan-to-labels program (`inference_device.build_program`) for
         `opts`, built once per spec and forward setting (it compiles once per bucket)."""
-        spec = self.device_spec(opts, want_proba)
+        spec = self.device_spec(opts, want_proba, group)
         policy = model_options.resolve_policy(opts.dtype) if opts.dtype is not None else None
         key = ("device", spec, policy, model_options.check_cpu_fusion(opts.cpu_fusion))
         if key not in self._forwards:
@@ -580,9 +582,11 @@ class Predictor:
         n_max = int(math.ceil(max(n, 1) / opts.point_bucket) * opts.point_bucket)
         return (n, *device.pad_inputs(points, ring, n_max))
 
-    def _predict_device(self, points, ring, opts: Options, want_proba: bool, fit) -> Prediction:
+    def _predict_device(
+        self, points, ring, opts: Options, want_proba: bool, fit, group: bool = False
+    ) -> Prediction:
         t0 = time.perf_counter()
-        program = self.device_program(opts, want_proba)
+        program = self.device_program(opts, want_proba, group)
         n, pts, rg = self.device_inputs(points, ring, opts)
         tta = self.device_transforms(opts)
         args = jax.device_put((pts, np.int32(n), rg, *tta))
@@ -590,12 +594,13 @@ class Predictor:
         out = program(self.params, self.batch_stats, *args)
         out = jax.block_until_ready(out)
         t2 = time.perf_counter()
-        labels, proba = out if want_proba else (out, None)
+        labels, proba, inst = out if isinstance(out, tuple) else (out, None, None)
         labels = np.asarray(labels)[:n]
         proba = None if proba is None else np.asarray(proba)[:n]
+        inst = None if inst is None else np.asarray(inst)[:n]
         t3 = time.perf_counter()
         self.last_timing = {"host": (t1 - t0) + (t3 - t2), "program": t2 - t1}
-        return Prediction(labels, None, None, {}, proba=proba, fit=fit)
+        return Prediction(labels, None, None, {}, instance=inst, proba=proba, fit=fit)
 
     def stream(self, scans, source: str | None = None, **overrides):
         """Labels (N,) int32 of each scan of `scans`, in order, on the device path

@@ -6,7 +6,8 @@
 points [N_max, 4] (x, y, z, intensity; rows >= n are padding), n [] int32, ring
 [N_max] int32 (rows by ring; ignored by elevation), mats [T, 3, 3] / shifts [T, 3] the
 TTA transforms, moved [T] bool (False: vote t takes the points as they are) -> labels
-[N_max] int32 (padding 0), and with `spec.want_proba` also the (N_max, C) vote average.
+[N_max] int32 (padding 0); with `spec.want_proba` or `spec.thing_ids` the triple (labels,
+the (N_max, C) vote average or None, instance [N_max] int32 or None).
 
 Inside, in this order, everything that `inference.Predictor` does on the host with
 numpy (the reference, `data/projection.py`, `data/pipeline.py`, `postprocess.py`), as
@@ -23,8 +24,13 @@ fixed-shape array programs:
   * each point's pixel prediction, kNN / NLA on the S x S window of its own image
     (`postprocess.knn` / `nla` rules: the k nearest by a stable top-k, ties to the window
     offset nearest the centre), the votes' average (`Predictor._vote`), the fallback
-    class of the points no view holds.
-Panoptic grouping is not part of the program (`Predictor` raises for it on this path).
+    class of the points no view holds;
+  * with `spec.thing_ids` (a panoptic model), `postprocess.panoptic_from_views` on vote
+    0's views: heatmap peaks by a k x k max-pool, the top k of each view by `top_k`,
+    moved by their offsets, merged by the greedy BEV suppression (a loop over the V k
+    candidates), each thing point grouped to the nearest kept centre within the limit,
+    its instance's majority class; the same float32 steps as the reference.
+
 The program serializes whole (`export.export_scan_program`) and converts to ONNX
 (`export.export_scan_onnx`): every operation has an ONNX form, and the two places where
 onnxruntime would differ are written so that it does not (the column's atan2 at a zero
@@ -81,6 +87,13 @@ class Spec:
     votes_per_batch: int = 1
     fallback_class: int = 1  # class of unplaced points when no point is placed at all
     want_proba: bool = False
+    # panoptic grouping (`postprocess.panoptic_from_views`' settings; () = none)
+    thing_ids: tuple = ()
+    center_threshold: float = 0.1
+    center_nms: int = 5
+    center_top_k: int = 100
+    merge_radius: float = 0.5
+    group_max_distance: float | None = 3.0
 
     @property
     def num_views(self) -> int:
@@ -279,6 +292,92 @@ def views_to_points(pred, rec, spec: Spec):
     return jnp.where(placed, out, 0).astype(jnp.int32), own
 
 
+# ----------------------------------------------------------------------------- panoptic
+
+
+def _max_pool(x, k: int):
+    """`postprocess._max_pool` (no wrap) of [H, W]: the k x k max, padded with -inf."""
+    r = k // 2
+    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (k, k), (1, 1), ((r, r), (r, r)))
+
+
+def _view_centres(heat, off, thing_px, proj_idx, xy, spec: Spec):
+    """One view's `postprocess.find_centers` candidates moved by their offsets: (k, 2)
+    BEV positions, (k,) scores (-inf: no candidate), k = min(top_k, H W); by decreasing
+    score, ties in row-major order (top_k's rule, as the stable sort)."""
+    h, w = heat.shape
+    hm = jnp.where(jnp.isfinite(heat), heat, -jnp.inf)
+    hm = jnp.where(thing_px, hm, -jnp.inf)
+    peak = (hm == _max_pool(hm, spec.center_nms)) & (hm > jnp.float32(spec.center_threshold))
+    score, flat = jax.lax.top_k(jnp.where(peak, hm, -jnp.inf).reshape(-1),
+                                min(spec.center_top_k, h * w))  # fmt: skip
+    winner = jnp.maximum(proj_idx.reshape(-1)[flat], 0)
+    return xy[winner] + off.reshape(-1, 2)[flat], score
+
+
+def _merge_centres(cands, scores, spec: Spec):
+    """`postprocess.merge_centers`: (top_k, 2) kept centres, best first, and how many
+    (the slots after them unused)."""
+    m, k = scores.shape[0], spec.center_top_k
+    order = jnp.argsort(-scores, stable=True)
+    c, s = cands[order], scores[order]
+    r2 = jnp.float32(spec.merge_radius) * jnp.float32(spec.merge_radius)
+
+    def body(i, carry):
+        alive, slot, kept = carry
+        take = alive[i] & (s[i] > -jnp.inf) & (kept < k)
+        slot = slot.at[i].set(jnp.where(take, kept, -1))
+        d = c - c[i]
+        far = _exact(d[:, 0] * d[:, 0]) + _exact(d[:, 1] * d[:, 1]) > r2
+        alive = jnp.where(take & (jnp.arange(m) > i), alive & far, alive)
+        return alive, slot, kept + take.astype(jnp.int32)
+
+    init = (jnp.ones(m, bool), jnp.full(m, -1, jnp.int32), jnp.int32(0))
+    _, slot, kept = jax.lax.fori_loop(0, m, body, init)
+    centres = jnp.full((k + 1, 2), jnp.inf, jnp.float32)  # slot k: the discarded rows
+    centres = centres.at[jnp.where(slot >= 0, slot, k)].set(c)
+    return centres[:k], kept
+
+
+def _group(xyz, sem, off, ok, centres, kept, spec: Spec):
+    """`postprocess.group_instances`: (instance, semantic) of every point."""
+    c = spec.num_classes
+    thing = jnp.isin(sem, jnp.asarray(spec.thing_ids, jnp.int32)) & ok
+    shifted = xyz[:, :2] + off
+    d = shifted[:, None, :] - centres[None, :, :]
+    d2 = _exact(d[..., 0] * d[..., 0]) + _exact(d[..., 1] * d[..., 1])
+    nearest = jnp.argmin(d2, axis=1).astype(jnp.int32)
+    near = jnp.min(d2, axis=1)
+    grouped = thing & (kept > 0)
+    if spec.group_max_distance is not None:
+        lim = jnp.float32(spec.group_max_distance)
+        grouped &= near <= lim * lim
+    instance = jnp.where(grouped, nearest + 1, 0)
+    counts = jnp.zeros((spec.center_top_k + 1, c), jnp.int32)
+    counts = counts.at[jnp.where(grouped, nearest, spec.center_top_k), sem].add(1)
+    majority = jnp.argmax(counts[:-1], axis=1).astype(jnp.int32)
+    return instance.astype(jnp.int32), jnp.where(grouped, majority[nearest], sem)
+
+
+def panoptic(outputs, preds, rec, pts, spec: Spec):
+    """`postprocess.panoptic_from_views` on the first vote's V views: (instance [N_max],
+    semantic [N_max]) (0 for unplaced points and padding)."""
+    nv = spec.num_views
+    heat = outputs["heatmap"][:nv].astype(jnp.float32).reshape(preds.shape)
+    off = outputs["offset"][:nv].astype(jnp.float32)
+    xy = pts[:, :2]
+    thing_px = jnp.isin(preds, jnp.asarray(spec.thing_ids, jnp.int32)) & (rec["proj_idx"] >= 0)
+    cands, scores = jax.vmap(lambda *a: _view_centres(*a, xy, spec))(
+        heat, off, thing_px, rec["proj_idx"]
+    )
+    centres, kept = _merge_centres(cands.reshape(-1, 2), scores.reshape(-1), spec)
+    ok = rec["point_view"] >= 0
+    sem = jnp.where(ok, _pixel_values(preds, rec), 0)
+    off_pt = jnp.where(ok[:, None], _pixel_values(off, rec), 0.0)
+    instance, semantic = _group(pts, sem, off_pt, ok, centres, kept, spec)
+    return jnp.where(ok, instance, 0), jnp.where(ok, semantic, 0)
+
+
 def _softmax(logits):
     """`inference._softmax` (max subtracted, exp, divided by the sum)."""
     z = jnp.exp(logits - jnp.max(logits, axis=-1, keepdims=True))
@@ -303,10 +402,14 @@ def scan_to_labels(forward, params, batch_stats, points, n, ring, mats, shifts, 
         pad = jnp.zeros(((chunks * per - t) * nv,) + images.shape[1:], images.dtype)
         images = jnp.concatenate([images, pad])
     images = images.reshape((chunks, per * nv) + images.shape[1:])
+    keys = ("logits", "heatmap", "offset") if spec.thing_ids else ("logits",)
+    run = lambda x: {k: v for k, v in forward(params, batch_stats, x).items() if k in keys}  # noqa: E731
     if chunks == 1:
-        logits = forward(params, batch_stats, images[0])["logits"][None]
+        out = jax.tree.map(lambda a: a[None], run(images[0]))
     else:
-        logits = jax.lax.map(lambda x: forward(params, batch_stats, x)["logits"], images)
+        out = jax.lax.map(run, images)
+    heads = {k: out[k][0] for k in keys[1:]}  # the first chunk holds vote 0's views
+    logits = out["logits"]
     logits = logits.astype(jnp.float32).reshape((chunks * per * nv,) + logits.shape[2:])
     logits = logits[: t * nv]
     if spec.knn_rule != "peer":
@@ -338,8 +441,16 @@ def scan_to_labels(forward, params, batch_stats, points, n, ring, mats, shifts, 
     counts = counts.at[IGNORE_ID].set(0)
     fallback = jnp.where(counts.max() > 0, jnp.argmax(counts), spec.fallback_class)
     labels = jnp.where(placed, labels, fallback)
+    instance = None
+    if spec.thing_ids:  # `Predictor.predict`'s grouping: vote 0's views and points
+        pts0 = jnp.where(moved[0], transform(points, mats[0], shifts[0]), points)
+        instance, grouped = panoptic(heads, preds[:nv], recs[0], pts0, spec)
+        labels = jnp.where(instance > 0, grouped, labels)
+        instance = jnp.where(real, instance, 0)
     labels = jnp.where(real, labels, 0).astype(jnp.int32)
-    return (labels, proba) if spec.want_proba else labels
+    if spec.want_proba or spec.thing_ids:
+        return labels, proba, instance
+    return labels
 
 
 def build_program(model, spec: Spec, cpu_fusion: str | None = None):

@@ -420,25 +420,28 @@ def merge_centers(
     center_xy: np.ndarray, score: np.ndarray, radius: float = 0.5, top_k: int | None = 100
 ) -> tuple[np.ndarray, np.ndarray]:
     """Greedy BEV suppression: by decreasing score, drop a centre within `radius` metres
-    of a kept one. center_xy (K, 2), score (K,) -> kept (K', 2), (K',), best first."""
-    c = np.asarray(center_xy, np.float64).reshape(-1, 2)
-    s = np.asarray(score, np.float64).reshape(-1)
+    of a kept one. center_xy (K, 2), score (K,) -> kept (K', 2), (K',), best first.
+    Float32 throughout, squared distances as dx * dx + dy * dy with each step rounded (the
+    device path's rule, `inference_device`)."""
+    c = np.asarray(center_xy, np.float32).reshape(-1, 2)
+    s = np.asarray(score, np.float32).reshape(-1)
     if s.shape[0] != c.shape[0]:
         raise ValueError(f"merge_centers: {c.shape[0]} centres but {s.shape[0]} scores")
     order = np.argsort(-s, kind="stable")
     c, s = c[order], s[order]
     alive = np.ones(len(s), bool)
     keep = []
-    r2 = float(radius) ** 2
+    r2 = np.float32(radius) * np.float32(radius)
     for i in range(len(s)):  # loop over candidates (<= a few hundred), not points
         if not alive[i]:
             continue
         keep.append(i)
         if top_k is not None and len(keep) >= top_k:
             break
-        alive[i + 1 :] &= np.sum((c[i + 1 :] - c[i]) ** 2, axis=1) > r2
+        d = c[i + 1 :] - c[i]
+        alive[i + 1 :] &= d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] > r2
     keep = np.asarray(keep, np.int64)
-    return c[keep].astype(np.float32), s[keep].astype(np.float32)
+    return c[keep], s[keep]
 
 
 def group_instances(
@@ -497,11 +500,11 @@ def group_instances(
     near_d2 = np.empty(idx.size, np.float32)
     for lo in range(0, idx.size, chunk):  # bounded (chunk, K) distance matrix
         d = shifted[lo : lo + chunk, None, :] - centres[None, :, :]
-        d2 = np.einsum("nkd,nkd->nk", d, d)
+        d2 = d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]  # each step rounded, no FMA
         nearest[lo : lo + chunk] = np.argmin(d2, axis=1)
         near_d2[lo : lo + chunk] = np.min(d2, axis=1)
     if max_distance is not None:
-        close = near_d2 <= np.float32(max_distance) ** 2
+        close = near_d2 <= np.float32(max_distance) * np.float32(max_distance)
         idx, nearest = idx[close], nearest[close]
         if idx.size == 0:
             return instance, semantic

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from configs import nuscenes as nuscenes_config
-from rangeformer_jax import export, inference
+from rangeformer_jax import export, inference, models
 from rangeformer_jax import inference_device as device
 from rangeformer_jax.data import datasets, pipeline
 from rangeformer_jax.data import nuscenes as nu
@@ -186,11 +186,34 @@ def test_the_scan_path_in_onnx_labels_as_the_predictor(predictor, scans, tmp_pat
     assert export.describe(path).startswith("ONNX opset 18 scan program: up to 8192 points")
 
 
+def test_panoptic_grouping_on_the_device_equals_numpy(predictor, scans):
+    """A panoptic RangeFormer (test variant, random weights, a heatmap bias of 1 so that
+    every view offers its top 100 candidates to the merge) on the real scans and the edge
+    scan: the device program's instances and labels are the numpy path's."""
+    c = predictor.config.copy_and_resolve_references()
+    c.model.name, c.model.variant, c.model.dtype = "rangeformer", "test", "float32"
+    c.model.panoptic = c.data.panoptic = True
+    model = models.build(c.model)
+    rng = jax.random.PRNGKey(0)
+    v = models.init_variables(model, rng, rng, models.input_shape(c.data))
+    params = jax.tree.map(lambda x: x, v["params"])
+    head = params["panoptic_head"]["heatmap_fc1"]
+    head["bias"] = jnp.ones_like(head["bias"])
+    pan = inference.Predictor(
+        model, params, v["batch_stats"], c, fit_check="off", point_bucket=BUCKET
+    )
+    for pts in (scans[0], scans[2], scans[-1]):
+        want, got = pan.predict(pts), pan.predict(pts, path="device")
+        assert want.instance.max() > 5  # instances formed, of several centres
+        np.testing.assert_array_equal(got.instance, want.instance)
+        np.testing.assert_array_equal(got.labels, want.labels)
+
+
 def test_device_path_refuses_what_it_does_not_do(predictor, scans):
     pts = scans[1]
     with pytest.raises(ValueError, match="ground truth"):
         predictor.predict(pts, semantic=np.zeros(len(pts), np.int32), path="device")
-    with pytest.raises(ValueError, match="does not group instances"):
+    with pytest.raises(ValueError, match="no panoptic head"):
         predictor.predict(pts, group_instances=True, path="device")
     with pytest.raises(ValueError, match="xla backend"):
         predictor(pts, path="device", backend="onnxruntime")
