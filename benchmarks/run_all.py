@@ -173,12 +173,17 @@ BENCHES = (
         "The real train step (configs/kitti.py full width, configs/kitti_str.py STR: every "
         "loss, AdamW, bf16 + remat; global batch 32 over 1, 4 or 8 chips, data parallel) and "
         "one scan's inference forward (V = num_sub x str_views RangePost views, one chip), "
+        "and the whole scan path (the device program: points to labels, 131072 points), "
         "compiled ahead of time for TPU v5e / v4 / v5p slices (libtpu) and an H100 (the CUDA "
         "plugin's environment, as gpu_memory), each compile in its own process: memory per "
         "chip against its HBM, XLA's flops and bytes per chip, and the roofline lower bound "
         "max(flops / peak, bytes / bandwidth) per step and for the paper's 60 epochs. Bounds, "
-        "not measurements. A target whose compiler is not installed is listed as not run; "
-        "jobs run in priority order until `--budget-s` (default 3000 s).",
+        "not measurements. The deviceless H100 compile reports no cost analysis: its one-chip "
+        "rows take the flops and bytes of the same program compiled for this host's CPU "
+        "(with the CPU's fusion, which moves more bytes than a GPU's: those bounds can exceed "
+        "the paper's measured GPU time, as they do here; the infer and scan rows compare "
+        "with each other, not with the paper). A target whose compiler is not installed is "
+        "listed as not run; jobs run in priority order until `--budget-s` (default 3000 s).",
         "Paper §4: 60 epochs at batch 32, about 32 hours on a single A100/V100.",
     ),
     Bench(
