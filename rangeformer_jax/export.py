@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rangeformer_jax.data import storage
 from rangeformer_jax.data.labels import IGNORE_ID
 from rangeformer_jax.models import cpu_kernels, numerics
 
@@ -131,11 +132,9 @@ def preprocessing_metadata(data) -> dict[str, Any]:
     }
 
 
-def _write_atomic(path: pathlib.Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+def _write_atomic(path, data: bytes) -> None:
+    """The whole file or nothing, on local disk or in a bucket (`storage.write_bytes`)."""
+    storage.write_bytes(path, data)
 
 
 def _write_metadata(path: pathlib.Path, meta: dict, class_names, data_config) -> None:
@@ -148,7 +147,7 @@ def _write_metadata(path: pathlib.Path, meta: dict, class_names, data_config) ->
     }
     if data_config is not None:
         meta["preprocessing"] = preprocessing_metadata(data_config)
-    pathlib.Path(str(path) + ".json").write_text(json.dumps(meta, indent=2))
+    storage.write_text(f"{path}.json", json.dumps(meta, indent=2))
 
 
 def export_forward(
@@ -195,7 +194,7 @@ def export_forward(
     # CPU kernels (custom calls that a loading process would not have registered).
     with cpu_kernels.disabled():
         exported = jax.export.export(jax.jit(fn), **kw)(*args)
-    path = pathlib.Path(path)
+    path = storage.path(path)
     _write_atomic(path, exported.serialize())
     out_shapes = {
         k: list(v.shape) for k, v in exported.out_tree.unflatten(exported.out_avals).items()
@@ -239,7 +238,7 @@ def load_exported(path: str | os.PathLike) -> Callable[..., Any]:
     """Reload a file written by `export_forward` or `export_scan_program` (needs only jax,
     not this package's model code): an `ExportedForward` callable, or an `ExportedScan`
     when its sidecar says it is the whole scan path."""
-    path = pathlib.Path(path)
+    path = storage.path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: exported model not found")
     try:
@@ -248,7 +247,7 @@ def load_exported(path: str | os.PathLike) -> Callable[..., Any]:
         raise ValueError(
             f"{path}: not a jax.export serialization ({type(e).__name__}: {e})"
         ) from None
-    meta_path = pathlib.Path(str(path) + ".json")
+    meta_path = storage.path(f"{path}.json")
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
     if meta is not None and meta.get("format") == SCAN_FORMAT:
         return ExportedScan(exported, meta)
@@ -327,7 +326,7 @@ def export_scan_program(
     # Traced here with the pure-JAX forms, as every exported file must be (export_forward).
     with cpu_kernels.disabled():
         exported = jax.export.export(jax.jit(scan), **kw)(*_scan_args(n_max))
-    path = pathlib.Path(path)
+    path = storage.path(path)
     _write_atomic(path, exported.serialize())
     meta = {"format": SCAN_FORMAT, **meta, "platforms": list(exported.platforms)}
     _write_metadata(path, meta, predictor.label_set.class_names, predictor.config.data)
@@ -366,14 +365,13 @@ def export_scan_onnx(
     :func:`check_scan` as the jitted program of the same float32 network does, at most
     :data:`SCAN_ONNX_MISMATCH` of the points differing (ExportError otherwise; the
     fraction goes into the sidecar). Returns the path written."""
-    import onnx
 
     _require_onnx()
     model = deployable(predictor.model_under(None))
     scan, n_max, meta = _scan_function(predictor, num_points, overrides, model)
     proto = _traced_onnx(scan, _scan_args(n_max), ("points", "n", "ring"), ("labels",),
                          opset, "rangeformer_jax_scan")  # fmt: skip
-    path = pathlib.Path(path)
+    path = storage.path(path)
     _write_atomic(path, proto.SerializeToString())
     meta = {"format": SCAN_ONNX_FORMAT, **meta, "opset": int(opset), "producer": _producer()}
     if check:
@@ -392,7 +390,7 @@ def export_scan_onnx(
                 f"{path}: onnxruntime labels {mismatch:.2e} of the check scan's points "
                 f"differently from the jitted program (> {SCAN_ONNX_MISMATCH:g})"
             )
-    onnx.checker.check_model(str(path))
+    _check_onnx_file(path)
     _write_metadata(path, meta, predictor.label_set.class_names, predictor.config.data)
     return path
 
@@ -534,7 +532,12 @@ def onnx_session(model_or_path, threads: int | None = None):
     if threads:
         opts.intra_op_num_threads = int(threads)
     src = model_or_path
-    src = src.SerializeToString() if hasattr(src, "SerializeToString") else str(src)
+    if hasattr(src, "SerializeToString"):
+        src = src.SerializeToString()
+    elif storage.is_url(src):
+        src = storage.path(src).read_bytes()
+    else:
+        src = str(src)
     return ort.InferenceSession(src, opts, providers=["CPUExecutionProvider"])
 
 
@@ -588,12 +591,11 @@ def export_onnx(
     Returns:
       the path written.
     """
-    import onnx
 
     from rangeformer_jax import models
 
     proto = onnx_model(model, params, batch_stats, image_shape, batch=batch, opset=opset)
-    path = pathlib.Path(path)
+    path = storage.path(path)
     _write_atomic(path, proto.SerializeToString())
     names = output_names(model)
     shapes = {o.name: [d.dim_param or d.dim_value for d in o.type.tensor_type.shape.dim]
@@ -620,9 +622,19 @@ def export_onnx(
                 f"{path}: onnxruntime's outputs differ from the jitted forward by {diff:.2e} "
                 f"(> {ONNX_TOLERANCE:g})"
             )
-    onnx.checker.check_model(str(path))
+    _check_onnx_file(path)
     _write_metadata(path, meta, class_names, data_config)
     return path
+
+
+def _check_onnx_file(path) -> None:
+    """onnx's checker on the written file (a bucket's object read back)."""
+    import onnx
+
+    if storage.is_url(path):
+        onnx.checker.check_model(onnx.load_from_string(storage.path(path).read_bytes()))
+    else:
+        onnx.checker.check_model(str(path))
 
 
 def _producer() -> str:
@@ -651,7 +663,7 @@ def export_scan(predictor, output_dir, fmt: str, *, num_points: int | None = Non
         raise ValueError(f"scan export format {fmt!r}: choose one of {SCAN_FORMATS}")
     if num_points is not None and num_points < 1:
         raise ValueError(f"export num_points must be >= 1, got {num_points}")
-    out = pathlib.Path(output_dir)
+    out = storage.path(output_dir)
     if fmt == "onnx_scan":
         opset = SCAN_ONNX_OPSET if opset is None else opset
         return export_scan_onnx(predictor, out / "scan.onnx", num_points, opset=opset)
@@ -682,7 +694,7 @@ def export_workdir(
     image = models.input_shape(cfg.data)[1:]
     kw = dict(class_names=datasets.get(cfg.data.dataset).label_set.class_names,
               data_config=cfg.data)  # fmt: skip
-    out = pathlib.Path(output_dir)
+    out = storage.path(output_dir)
     params, stats = variables["params"], variables["batch_stats"]
     if fmt == "onnx":
         opset = ONNX_OPSET if opset is None else opset
@@ -694,7 +706,7 @@ def export_workdir(
 def describe(path: str | os.PathLike) -> str:
     """One line about an export, from its sidecar: format, input and outputs, and for ONNX
     the opset and onnxruntime's check."""
-    meta = json.loads(pathlib.Path(str(path) + ".json").read_text())
+    meta = json.loads(storage.path(f"{path}.json").read_text())
     dims = lambda shape: "x".join(str(d) for d in shape)  # noqa: E731
     if meta["format"] in (SCAN_FORMAT, SCAN_ONNX_FORMAT):
         st = meta["settings"]

@@ -18,7 +18,7 @@ import pytest
 from conftest import trained_run_config
 from object_stores import free_port
 
-from rangeformer_jax import checkpoint, evaluation, predict, pretrained, train
+from rangeformer_jax import checkpoint, evaluation, export, inference, predict, pretrained, train
 from rangeformer_jax.data import point_files, semantic_kitti, storage, synthetic
 
 # One worker for the module (--dist loadgroup): one pair of servers per test session, and
@@ -243,7 +243,7 @@ def _files(root) -> dict[str, bytes]:
 
 @pytest.mark.slow  # trains: out of the fast subset
 def test_a_run_in_a_bucket_equals_the_run_on_local_disk(
-    bucket, trained_run, local_outputs, synthetic_root
+    bucket, trained_run, local_outputs, synthetic_root, tmp_path
 ):
     cfg, local_dir, _ = trained_run
     local_ev, local_out, local_result = local_outputs
@@ -282,6 +282,19 @@ def test_a_run_in_a_bucket_equals_the_run_on_local_disk(
     for name, data in evals.items():
         want = json.dumps(local_ev, indent=2) if name.endswith("json") else local_ev["table"]
         assert data.decode() == want + "\n", name
+    # exports to the bucket: the forward and the whole scan path, read back from it
+    fwd = export.load_exported(export.export_workdir(workdir, base / "deploy", "stablehlo"))
+    images = export.check_images(fwd.input_shape)
+    local_fwd = export.load_exported(export.export_workdir(local_dir, tmp_path, "stablehlo"))
+    np.testing.assert_array_equal(fwd(images)["logits"], local_fwd(images)["logits"])
+    scan_url = export.export_scan(
+        inference.Predictor.from_workdir(workdir), base / "deploy", "stablehlo_scan"
+    )
+    assert json.loads((base / "deploy" / "scan.jaxexport.json").read_text())["bucket"] == 16384
+    scan = synthetic_root / "sequences" / "01" / "velodyne" / "000000.bin"
+    pts = semantic_kitti.read_scan(scan)[:12000]  # within the workdir's bucket of 16384
+    labels = export.load_exported(scan_url)(pts)
+    np.testing.assert_array_equal(labels, inference.Predictor.from_workdir(local_dir)(pts))
     ours, theirs = _files(out), _files(local_out)
     assert sorted(ours) == sorted(theirs) and any(k.endswith(".label") for k in ours)
     for name, data in ours.items():
