@@ -14,7 +14,7 @@ import pathlib
 import numpy as np
 
 from rangeformer_jax import viz
-from rangeformer_jax.data import corruptions, datasets, projection
+from rangeformer_jax.data import corruptions, datasets, projection, storage
 from rangeformer_jax.data import labels as labels_lib
 
 NOISE_RGB = (150, 150, 150)
@@ -111,4 +111,4 @@ def dataset_figure(data, split: str, out_dir: pathlib.Path, seed: int = 0) -> pa
     copies = corrupted_copies(scan["points"], scan["ring"], scan["semantic"], ds.name, seed, i)
     fig = corruption_figure(copies, ds.label_set, int(data.height), 1024,
                             (data.fov_up, data.fov_down), title=ds.scan_name(rec))  # fmt: skip
-    return viz.save_png(fig, pathlib.Path(out_dir) / "corruptions.png")
+    return viz.save_png(fig, storage.join(out_dir, "corruptions.png"))

@@ -32,6 +32,7 @@ import numpy as np
 
 from rangeformer_jax import checkpoint, distributed, models, pretrained, train
 from rangeformer_jax import config as config_lib
+from rangeformer_jax.data import storage
 
 INFO_FILE = "released.json"
 
@@ -56,21 +57,15 @@ def import_checkpoint(config, path, workdir) -> dict:
     """Write WORKDIR from the checkpoint at `path` (module docstring); returns what
     released.json holds. Raises WeightsError for a file of another network or class count,
     and when WORKDIR already has checkpoints (nothing there is overwritten)."""
-    path, workdir = pathlib.Path(path), pathlib.Path(workdir)
-    if path.is_dir():  # a lidar-bonnetal or SalsaNext model directory
-        obj, state_dict, config, found = read_model_dir(config, path)
-    else:
-        obj = pretrained.read_torch_file(path)
-        state_dict = pretrained.tensors_of(obj, path)
+    path, workdir = storage.path(path), storage.path(workdir)
+    if storage.is_url(path) and not path.exists():
+        storage.check_bucket(path)
+        raise FileNotFoundError(f"{path}: no such checkpoint file or model directory")
+    with storage.local_copy(path) as local:  # torch.load and yaml read local files
         try:
-            found = network_of(state_dict)
+            obj, state_dict, config, found = _read_release(config, local)
         except pretrained.WeightsError as e:
-            raise pretrained.WeightsError(f"{path}: {e}") from None
-        if found != config.model.name:
-            raise pretrained.WeightsError(
-                f"{path}: a {found} checkpoint, but the config builds {config.model.name} "
-                f"(use configs/released.py:{found})"
-            )
+            raise pretrained.WeightsError(str(e).replace(str(local), str(path))) from None
     heads = [v.shape[0] for k, v in state_dict.items()
              if k.endswith(("semantic_output.bias", "head.1.bias", "logits.bias"))]  # fmt: skip
     classes = heads[0] if heads else None
@@ -86,7 +81,7 @@ def import_checkpoint(config, path, workdir) -> dict:
     config.model.init_from = str(path.absolute())
     config.mesh.data = 1
     config_lib.validate_config(config, 1)
-    workdir.mkdir(parents=True, exist_ok=True)
+    storage.makedirs(workdir)
     mesh = train.make_mesh(config)
     tx = train.make_optimizer(config, train.total_steps(config, 1), 1)
     state, shardings = train.create_train_state(config, models.build(config.model), tx, mesh)
@@ -105,8 +100,27 @@ def import_checkpoint(config, path, workdir) -> dict:
     }
     checkpoint.write_workdir(workdir, state, config)
     if distributed.is_primary():
-        (workdir / INFO_FILE).write_text(json.dumps(info, indent=2) + "\n")
+        storage.write_text(workdir / INFO_FILE, json.dumps(info, indent=2) + "\n")
     return info
+
+
+def _read_release(config, path: pathlib.Path):
+    """(the file's object, its tensors, the config, the network) of a local checkpoint
+    file or model directory."""
+    if path.is_dir():  # a lidar-bonnetal or SalsaNext model directory
+        return read_model_dir(config, path)
+    obj = pretrained.read_torch_file(path)
+    state_dict = pretrained.tensors_of(obj, path)
+    try:
+        found = network_of(state_dict)
+    except pretrained.WeightsError as e:
+        raise pretrained.WeightsError(f"{path}: {e}") from None
+    if found != config.model.name:
+        raise pretrained.WeightsError(
+            f"{path}: a {found} checkpoint, but the config builds {config.model.name} "
+            f"(use configs/released.py:{found})"
+        )
+    return obj, state_dict, config, found
 
 
 # ------------------------------------------------ lidar-bonnetal and SalsaNext model dirs

@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from rangeformer_jax import commands, distributed, evaluation, inference
-from rangeformer_jax.data import corruptions, datasets
+from rangeformer_jax.data import corruptions, datasets, storage
 from rangeformer_jax.data import labels as labels_lib
 from rangeformer_jax.data import semantic_kitti as sk
 
@@ -100,7 +100,7 @@ def load_baseline(spec: str, sensor: str) -> tuple[str, dict[str, float]]:
     an earlier robustness JSON (its corruptions' mean mIoU)."""
     if spec in ("", "minkunet18"):
         return f"MinkUNet-18 (Robo3D, {BENCHMARK_NAME[sensor]})", dict(MINKUNET18[sensor])
-    path = pathlib.Path(spec)
+    path = storage.path(spec)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: robustness baseline not found (a robustness JSON)")
     try:
@@ -135,9 +135,10 @@ def corrupted_loader(ds: datasets.Dataset, corruption: str, severity: str, seed:
     return load
 
 
-def released_records(root: pathlib.Path, corruption: str, severity: str) -> list:
-    """The scans of ROOT/<corruption>/<severity>/velodyne (labels alongside), sorted."""
-    base = pathlib.Path(root) / corruption / severity
+def released_records(root, corruption: str, severity: str) -> list:
+    """The scans of ROOT/<corruption>/<severity>/velodyne (labels alongside), sorted; ROOT
+    local or a bucket's URL."""
+    base = storage.join(root, corruption, severity)
     scans = sorted((base / "velodyne").glob("*.bin"))
     if not scans:
         raise sk.DataError(f"{base / 'velodyne'}: no .bin scans (released corrupted layout)")
@@ -200,7 +201,7 @@ def evaluate_robustness(
         for s in SEVERITIES:
             kwargs = {"name": f"{split_name}/{c}/{s}", "progress": progress}
             if root:
-                recs = released_records(pathlib.Path(root), c, s)
+                recs = released_records(root, c, s)
                 kwargs.update(records=recs, load=released_loader(ds.label_set))
             else:
                 kwargs.update(load=corrupted_loader(ds, c, s, seed))
@@ -265,7 +266,7 @@ def robustness_workdir(config, workdir, split=None, visualize: bool = False,
     WORKDIR/eval/robustness_<split>.{json,txt} (and with `visualize` the pictures of the
     split's first scan under every corruption, WORKDIR/eval/viz/corruptions.png)."""
     distributed.initialize_if_asked(config)
-    workdir = pathlib.Path(workdir)
+    workdir = storage.path(workdir)
     cfg = commands.resolve_config(config, workdir)
     predictor = inference.Predictor.from_workdir(workdir, step, config=cfg)
     split = "val" if split is None else split

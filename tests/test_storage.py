@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import http.server
 import json
+import pathlib
+import shutil
 import threading
 import uuid
 
@@ -147,6 +149,20 @@ def test_missing_bucket_and_object_are_one_line(bucket, run_config, tmp_path):
     with pytest.raises(semantic_kitti.DataError) as e:
         train.train_and_evaluate(c, tmp_path / "run")
     _one_line(e.value, f"{bucket}/no-such-dataset does not exist")
+    # --mode=import of a release in a bucket: a missing object, then one that is no
+    # PyTorch file, each named by its URL
+    from configs import released as released_config
+    from rangeformer_jax import released
+
+    rel = released_config.get_config("cenet")
+    with pytest.raises(FileNotFoundError) as e:
+        released.import_checkpoint(rel, f"{bucket}/no-such-model", tmp_path / "w")
+    _one_line(e.value, f"{bucket}/no-such-model: no such checkpoint")
+    bad = _fresh(bucket) / "SENet_valid_best"
+    bad.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(pretrained.WeightsError) as e:
+        released.import_checkpoint(rel, bad, tmp_path / "w")
+    _one_line(e.value, f"{bad}: truncated or not a PyTorch file")
 
 
 _GCS_DENIED = b'{"error": {"code": 403, "message": "caller does not have storage.objects.get"}}'
@@ -304,6 +320,35 @@ def test_a_run_in_a_bucket_equals_the_run_on_local_disk(
             assert a_set == b_set, name
         else:
             assert data == theirs[name], name
+
+
+def test_robustness_reads_a_released_layout_in_a_bucket(bucket, trained_run, tmp_path):
+    """A released SemanticKITTI-C layout (one corruption, the val scans as its three
+    severities) scores the same from a bucket as from local disk; a baseline JSON and the
+    corruption pictures go through the bucket too."""
+    from rangeformer_jax import corruption_viz, robustness
+
+    cfg, workdir, _ = trained_run
+    src = pathlib.Path(cfg.data.root) / "sequences" / "01"
+    local = tmp_path / "kitti_c"
+    for sev in ("light", "moderate", "heavy"):
+        for kind in ("velodyne", "labels"):
+            shutil.copytree(src / kind, local / "beam_missing" / sev / kind)
+    url = _fresh(bucket) / "kitti_c"
+    storage.upload_tree(local, url)
+    predictor = inference.Predictor.from_workdir(workdir)
+    kw = dict(max_scans=1, corruption_names=("beam_missing",), progress=False)
+    here = robustness.evaluate_robustness(predictor, cfg.data, "val", root=local, **kw)
+    there = robustness.evaluate_robustness(predictor, cfg.data, "val", root=url, **kw)
+    assert there["corruptions"] == here["corruptions"] and here["corruptions"]["beam_missing"]
+    result = url.parent / "robustness.json"
+    result.write_text(json.dumps(here))
+    name, scores = robustness.load_baseline(str(result), "kitti")
+    assert name == str(result) and scores["clean"] == here["clean_miou"]
+    assert scores["beam_missing"] == here["corruptions"]["beam_missing"]["miou"]
+    if bucket.startswith("gs"):  # the same path layer for both: one picture is enough
+        png = corruption_viz.dataset_figure(cfg.data, "val", url.parent / "viz")
+        assert str(png).startswith(bucket) and png.stat().st_size > 10000
 
 
 # ----------------------------------------------------------------------------- bad files
