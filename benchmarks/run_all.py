@@ -357,6 +357,21 @@ BENCHES = (
         "Robo3D (SemanticKITTI-C): MinkUNet-18 mCE 100 %, mRR 81.9 %.",
     ),
     Bench(
+        "loader",
+        "The training loader from a bucket with a remote store's latency",
+        (),
+        ("--batches", "3", "--settings", "0x1,1x1", "--no-loop"),
+        "The training pipeline of configs/kitti.py:test (read, CommonAug + RangeAug, "
+        "projection, batch 2) on the shared real scans, from local disk and from a GCS "
+        "emulator and moto's S3 server on 127.0.0.1 behind a proxy that holds every request "
+        "20 ms (a cloud store's latency): scans/s with 0, 1 and 2 grain worker processes and "
+        "1 or 4 reading threads each; then the train loop against its compiled step alone "
+        "with the data on local disk and in the delayed bucket (data.read_threads' default "
+        "-1: 1 thread locally, 4 for a bucket). On this 2-core machine the workers share "
+        "the cores with the main process.",
+        "",
+    ),
+    Bench(
         "storage",
         "Reading scans through the path layer: local disk and object stores on loopback",
         ("--reps", "30"),

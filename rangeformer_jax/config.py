@@ -108,7 +108,10 @@ def data_config() -> ml_collections.ConfigDict:
     # A training scan or label file whose size does not fit (data/scan_check.py, checked
     # before step 1): "stop" the run naming them, or "skip" them (counted in the metrics).
     c.on_bad_scan = "stop"
-    c.read_threads = 1  # threads per process reading and transforming records
+    # threads per process reading and transforming records (they read ahead); -1: 1 on
+    # local disk, 4 when data.root is a bucket's URL, whose per-request latency they
+    # overlap (benchmarks/loader.py: 8 -> 20 scans/s at 20 ms a request)
+    c.read_threads = -1
     c.prefetch = 2  # batches buffered per process / worker
     return c
 

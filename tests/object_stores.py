@@ -128,3 +128,68 @@ def start(kind: str, lifetime_s: float = 3600.0) -> Server:
         stdin=subprocess.DEVNULL,
     )
     return Server(kind, port, proc)
+
+
+class DelayProxy:
+    """An HTTP proxy on 127.0.0.1 in front of `upstream` (a server's url) that holds every
+    request `delay_s` before forwarding it: a remote store's per-request latency, on
+    loopback (benchmarks/loader.py). Each request is forwarded whole and answered with a
+    Content-Length; `stop()` shuts it down."""
+
+    def __init__(self, upstream: str, delay_s: float):
+        import http.client
+        import http.server
+        import threading
+        import urllib.parse
+
+        up = urllib.parse.urlsplit(upstream)
+        delay = float(delay_s)
+        proxy = self
+        self.requests: list[str] = []  # "METHOD path" of every request forwarded
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def _forward(self):
+                n = int(self.headers.get("Content-Length") or 0)
+                body = self.rfile.read(n) if n else None
+                proxy.requests.append(f"{self.command} {self.path}")
+                time.sleep(delay)
+                conn = http.client.HTTPConnection(up.hostname, up.port, timeout=60)
+                try:
+                    headers = {k: v for k, v in self.headers.items() if k.lower() != "host"}
+                    headers["Host"] = up.netloc
+                    conn.request(self.command, self.path, body=body, headers=headers)
+                    resp = conn.getresponse()
+                    data = resp.read()
+                finally:
+                    conn.close()
+                self.send_response(resp.status, resp.reason)
+                for k, v in resp.getheaders():
+                    if k.lower() not in ("transfer-encoding", "content-length", "connection"):
+                        self.send_header(k, v)
+                self.send_header("Content-Length", str(len(data)))
+                try:
+                    self.end_headers()
+                    if self.command != "HEAD":
+                        self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):
+                    pass  # a client that went away (a grain worker shut down)
+
+            do_GET = do_HEAD = do_PUT = do_POST = do_DELETE = do_PATCH = _forward
+
+            def log_message(self, *args):
+                pass
+
+        self.server = http.server.ThreadingHTTPServer(("127.0.0.1", free_port()), Handler)
+        self.server.daemon_threads = True
+        self.thread = threading.Thread(target=self.server.serve_forever, daemon=True)
+        self.thread.start()
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.server.server_address[1]}"
+
+    def stop(self) -> None:
+        self.server.shutdown()
+        self.server.server_close()

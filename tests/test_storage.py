@@ -76,6 +76,30 @@ def test_path_layer_round_trip(bucket, tmp_path):
         assert (base / "gen" / rel).read_bytes() == (tmp_path / "gen" / rel).read_bytes()
 
 
+def test_a_scan_and_its_labels_cost_one_request_each(bucket, object_stores, monkeypatch):
+    """Read as a loader's worker process reads (no listing cached): one GET per file, no
+    metadata request before it (that doubled and tripled the requests per scan)."""
+    from object_stores import DelayProxy
+
+    server = object_stores[bucket.split("://")[0]]
+    base = _fresh(bucket)
+    scans = [base / f"{i}.bin" for i in range(2)]
+    for scan in scans:
+        storage.tofile(np.ones((10, 4), np.float32), scan)
+        storage.tofile(np.ones(10, np.uint32), scan.with_suffix(".label"))
+    proxy = DelayProxy(server.url, 0.0)
+    try:
+        for k, v in server.environ().items():  # a new endpoint: a new client, nothing cached
+            monkeypatch.setenv(k, v.replace(server.url, proxy.url))
+        semantic_kitti.read_scan(scans[0])  # the client's own first requests
+        proxy.requests.clear()
+        semantic_kitti.read_scan(scans[1])
+        semantic_kitti.read_label(scans[1].with_suffix(".label"), 10)
+        assert [r.split(" ")[0] for r in proxy.requests] == ["GET", "GET"], proxy.requests
+    finally:
+        proxy.stop()
+
+
 def test_local_paths_stay_pathlib(tmp_path):
     # local files take today's path: pathlib and np.fromfile, no fsspec
     assert type(storage.path(str(tmp_path))) is type(tmp_path)

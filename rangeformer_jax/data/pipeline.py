@@ -58,7 +58,15 @@ from collections.abc import Sequence
 import grain
 import numpy as np
 
-from rangeformer_jax.data import allocator, augment, corruptions, datasets, projection, targets
+from rangeformer_jax.data import (
+    allocator,
+    augment,
+    corruptions,
+    datasets,
+    projection,
+    storage,
+    targets,
+)
 from rangeformer_jax.data.semantic_kitti import DataError
 
 
@@ -352,13 +360,19 @@ def _process() -> tuple[int, int]:
     return jax.process_index(), jax.process_count()
 
 
+# Reading threads per process for data in a bucket (data.read_threads = -1).
+REMOTE_READ_THREADS = 4
+
+
 def _to_iter(ds: grain.MapDataset, data, num_workers: int | None) -> grain.IterDataset:
     from absl import flags
 
     # grain reads absl flags; outside an absl main (tests, notebooks) they are unparsed.
     if not flags.FLAGS.is_parsed():
         flags.FLAGS.mark_as_parsed()
-    threads = int(data.get("read_threads", 1))
+    threads = int(data.get("read_threads", -1))
+    if threads < 0:  # config.py: 1 locally, REMOTE_READ_THREADS for a bucket
+        threads = REMOTE_READ_THREADS if storage.is_url(str(data.get("root", ""))) else 1
     prefetch = max(1, int(data.prefetch))
     it = ds.to_iter_dataset(
         grain.ReadOptions(num_threads=threads, prefetch_buffer_size=prefetch if threads else 0)

@@ -125,16 +125,12 @@ def read_points(path: str | os.PathLike, num_fields: int) -> np.ndarray:
     errors for bad files."""
     path = storage.path(path)
     try:
-        size = storage.size(path)
+        points = storage.read_records(path, np.float32, 4 * num_fields)
     except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
         raise DataError(f"{path}: scan file not found") from None
-    record = 4 * num_fields
-    if size % record:
-        raise DataError(
-            f"{path}: truncated or not a {num_fields}-float point file "
-            f"({size} bytes is not a multiple of {record})"
-        )
-    return storage.fromfile(path, np.float32).reshape(-1, num_fields)
+    except storage.PartialRecordError as e:
+        raise DataError(f"{path}: truncated or not a {num_fields}-float point file ({e})") from None
+    return points.reshape(-1, num_fields)
 
 
 def read_scan(path: str | os.PathLike) -> np.ndarray:
@@ -153,12 +149,11 @@ def read_label(path: str | os.PathLike, num_points: int | None = None):
     """
     path = storage.path(path)
     try:
-        size = storage.size(path)
+        raw = storage.read_records(path, np.uint32, 4)
     except (FileNotFoundError, IsADirectoryError, NotADirectoryError):
         raise DataError(f"{path}: label file not found") from None
-    if size % 4:
-        raise DataError(f"{path}: truncated label file ({size} bytes is not a multiple of 4)")
-    raw = storage.fromfile(path, np.uint32)
+    except storage.PartialRecordError as e:
+        raise DataError(f"{path}: truncated label file ({e})") from None
     if num_points is not None and raw.shape[0] != num_points:
         raise DataError(f"{path}: {raw.shape[0]} labels for a scan of {num_points} points")
     return (raw & 0xFFFF).astype(np.int32), (raw >> 16).astype(np.int32)

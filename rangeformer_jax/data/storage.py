@@ -309,9 +309,12 @@ class URLPath:
         del parents, exist_ok  # no folders in object storage; the bucket must exist
         check_bucket(self)
 
-    def read_bytes(self) -> bytes:
+    def read_bytes(self, one_request: bool = False) -> bytes:
+        """The object's bytes; `one_request`: a single GET (s3fs otherwise asks for the
+        size first, to split a large object's download into concurrent ranges)."""
+        kw = {"max_concurrency": 1} if one_request and self.scheme == "s3" else {}
         with _errors(str(self)):
-            return self.fs.cat_file(self.key)
+            return self.fs.cat_file(self.key, **kw)
 
     def read_text(self, encoding: str = "utf-8") -> str:
         return self.read_bytes().decode(encoding)
@@ -346,6 +349,32 @@ def fromfile(p, dtype) -> np.ndarray:
     p = path(p)
     if isinstance(p, URLPath):
         return np.frombuffer(p.read_bytes(), dtype=dtype).copy()
+    return np.fromfile(p, dtype=dtype)
+
+
+class PartialRecordError(ValueError):
+    """A file whose size is not a whole number of records (`nbytes`, `record`)."""
+
+    def __init__(self, nbytes: int, record: int):
+        super().__init__(f"{nbytes} bytes is not a multiple of {record}")
+        self.nbytes, self.record = nbytes, record
+
+
+def read_records(p, dtype, record: int) -> np.ndarray:
+    """The file at `p` as a flat `dtype` array, its size checked to be a multiple of
+    `record` bytes first (PartialRecordError; FileNotFoundError / IsADirectoryError when
+    there is no such file). Locally a stat, then `np.fromfile`; on a URL one request for
+    the object's bytes, whose length is checked: no metadata request, which a process
+    without the listing cache (a loader's worker) would pay per file."""
+    p = path(p)
+    if isinstance(p, URLPath):
+        data = p.read_bytes(one_request=True)
+        if len(data) % record:
+            raise PartialRecordError(len(data), record)
+        return np.frombuffer(data, dtype=dtype).copy()
+    nbytes = size(p)
+    if nbytes % record:
+        raise PartialRecordError(nbytes, record)
     return np.fromfile(p, dtype=dtype)
 
 
