@@ -277,6 +277,24 @@ def real_run(kitti_root, tmp_path_factory):
     return c, workdir, train.train_and_evaluate(c, workdir)
 
 
+def panoptic_rangeformer(c):
+    """(model, params, batch_stats) of a panoptic RangeFormer for config `c` (which is set
+    to it in place), random weights with a heatmap bias of 1: centres everywhere, so that
+    instances gather points of mixed predicted classes (what grouping and per-point
+    scoring must agree on)."""
+    from rangeformer_jax import models
+
+    c.model.name = "rangeformer"  # the network with a panoptic head
+    c.model.panoptic = c.data.panoptic = True
+    model = models.build(c.model)
+    rng = jax.random.PRNGKey(0)
+    variables = models.init_variables(model, rng, rng, models.input_shape(c.data))
+    params = jax.tree_util.tree_map(lambda x: x, variables["params"])
+    head = params["panoptic_head"]["heatmap_fc1"]
+    head["bias"] = jax.numpy.ones_like(head["bias"])
+    return model, params, variables["batch_stats"]
+
+
 def subprocess_env(devices: int = 8) -> dict:
     """The environment of a test's `launch.py` subprocess: `devices` CPU devices, the
     suite's XLA flags and compilation cache."""

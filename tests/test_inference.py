@@ -13,11 +13,11 @@ import pathlib
 import shutil
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import panoptic_rangeformer
 
-from rangeformer_jax import checkpoint, commands, evaluation, inference, models, predict
+from rangeformer_jax import checkpoint, commands, evaluation, inference, predict
 from rangeformer_jax.data import datasets, point_files
 from rangeformer_jax.data import labels as L
 from rangeformer_jax.data import nuscenes as nu
@@ -112,7 +112,6 @@ def test_predictor_dtype_option_runs_the_bfloat16_matmul_forward(predictor, scan
 
 
 def _leaves(tree):
-    import jax
 
     return jax.tree.leaves(tree)
 
@@ -323,17 +322,8 @@ def test_final_training_validation_equals_eval_mode(trained):
 
 
 def _panoptic_predictor(c):
-    c.model.name = "rangeformer"  # the network with a panoptic head
-    c.model.panoptic = c.data.panoptic = True
-    model = models.build(c.model)
-    rng = jax.random.PRNGKey(0)
-    variables = models.init_variables(model, rng, rng, models.input_shape(c.data))
-    # A heatmap bias of 1 puts centres everywhere: random weights then give instances
-    # whose points have mixed predicted classes (what per-point scoring would disagree on).
-    params = jax.tree_util.tree_map(lambda x: x, variables["params"])
-    head = params["panoptic_head"]["heatmap_fc1"]
-    head["bias"] = jnp.ones_like(head["bias"])
-    return inference.Predictor(model, params, variables["batch_stats"], c, num_sub=1, tta_votes=1)
+    model, params, stats = panoptic_rangeformer(c)
+    return inference.Predictor(model, params, stats, c, num_sub=1, tta_votes=1)
 
 
 def test_evaluator_scores_what_eval_mode_predicts_panoptic(run_config, synthetic_root, tmp_path):

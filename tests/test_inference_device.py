@@ -18,9 +18,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import panoptic_rangeformer
 
 from configs import nuscenes as nuscenes_config
-from rangeformer_jax import export, inference, models
+from rangeformer_jax import export, inference
 from rangeformer_jax import inference_device as device
 from rangeformer_jax.data import datasets, pipeline
 from rangeformer_jax.data import nuscenes as nu
@@ -191,17 +192,9 @@ def test_panoptic_grouping_on_the_device_equals_numpy(predictor, scans):
     every view offers its top 100 candidates to the merge) on the real scans and the edge
     scan: the device program's instances and labels are the numpy path's."""
     c = predictor.config.copy_and_resolve_references()
-    c.model.name, c.model.variant, c.model.dtype = "rangeformer", "test", "float32"
-    c.model.panoptic = c.data.panoptic = True
-    model = models.build(c.model)
-    rng = jax.random.PRNGKey(0)
-    v = models.init_variables(model, rng, rng, models.input_shape(c.data))
-    params = jax.tree.map(lambda x: x, v["params"])
-    head = params["panoptic_head"]["heatmap_fc1"]
-    head["bias"] = jnp.ones_like(head["bias"])
-    pan = inference.Predictor(
-        model, params, v["batch_stats"], c, fit_check="off", point_bucket=BUCKET
-    )
+    c.model.variant, c.model.dtype = "test", "float32"
+    model, params, stats = panoptic_rangeformer(c)
+    pan = inference.Predictor(model, params, stats, c, fit_check="off", point_bucket=BUCKET)
     for pts in (scans[0], scans[2], scans[-1]):
         want, got = pan.predict(pts), pan.predict(pts, path="device")
         assert want.instance.max() > 5  # instances formed, of several centres
