@@ -34,6 +34,12 @@ the others, the rest skipped once ``--budget-s`` is spent:
 6. ``loop``: the training loop (``train.run_steps``: data, transfer, metrics, logging,
    checkpoints) against its compiled step alone, the demo's config, 50 steps x 3 rounds
    alternated (target: within 3%).
+7. ``scan``: the three shared real scans on both inference paths (benchmarks/inference.py):
+   the numpy path's host rasterize + post-processing around the jitted forward against the
+   device program from points to labels (``base``, 64x2048, RangePost 3 + kNN; ``--quick``:
+   ``test`` at 64x256, one scan cut to 16000 points): host ms (target 2), program ms
+   against the paper's 37 ms, labels equal, and the stream's scans/s against 1 / program
+   time (target 0.95).
 
 Writes ``DIR/device_check.json`` (every figure, written again after each section, so a
 run that is cut off keeps what it measured) and ``DIR/device_check.md`` (the summary that
@@ -400,6 +406,30 @@ def peer_networks(a) -> dict:
     return {"device": device, "rows": rows}
 
 
+def scan_paths(a) -> dict:
+    """The shared real scans labelled on both inference paths (benchmarks/inference.py's
+    `paths`: the numpy path's host stages around the jitted forward, against the device
+    program from points to labels), RangePost 3 + kNN, one TTA vote: per scan host ms,
+    program / forward ms, total, and the stream's scans/s against 1 / program time."""
+    try:
+        from benchmarks import inference as bench_inference
+        from benchmarks import postprocess as bench_pp
+    except ModuleNotFoundError:  # run as `python benchmarks/device_check.py`
+        import inference as bench_inference
+        import postprocess as bench_pp
+
+    from benchmarks import common
+
+    scans = bench_pp.load_scans(common.kitti_root())[: a.scan_scans]
+    scans = [(s[0][: a.scan_points],) for s in scans]
+    rows = bench_inference.paths(a.scan_variant, scans, a.scan_width, 1, 1, a.scan_stream)
+    keys = ("path", "host_ms", "program_ms", "total_ms", "scans_per_s", "x_program",
+            "compile_s", "labels_equal")  # fmt: skip
+    return {"variant": a.scan_variant, "size": f"64x{a.scan_width}",
+            "points": int(np.mean([len(s[0]) for s in scans])),
+            "rows": [dict(zip(keys, row, strict=True)) for row in rows]}  # fmt: skip
+
+
 SECTIONS = {
     "parity": parity,
     "train": train_step,
@@ -407,6 +437,7 @@ SECTIONS = {
     "grad": grad,
     "peers": peer_networks,
     "loop": loop,
+    "scan": scan_paths,
 }
 
 
@@ -473,6 +504,16 @@ def summary(res: dict) -> str:
                 + ", ".join(f"{1e3 * x:.1f}" for x in r["loop_s"])
                 + " ms"
             )
+        elif name == "scan":
+            lines.append(f"{r['variant']} {r['size']}, {r['points']} points a scan:")
+            lines += _table(
+                ("path", "host ms", "program / forward ms", "total ms", "scans/s",
+                 "scans/s x program s", "compile s", "labels = numpy's"),
+                [(x["path"], f"{x['host_ms']:.1f}", f"{x['program_ms']:.1f}",
+                  f"{x['total_ms']:.1f}", f"{x['scans_per_s']:.2f}", f"{x['x_program']:.2f}",
+                  f"{x['compile_s']:.1f}", "yes" if x["labels_equal"] else "NO")
+                 for x in r["rows"]],
+            )  # fmt: skip
         elif name == "train":
             lines += _table(
                 ("setting", "image", "batch", "scans/s", "step GB/sample", "peak GB so far",
@@ -515,6 +556,8 @@ def main(argv=None) -> int:
         a.peer_size = (16, 64)
         a.peer_networks = ("fidnet",)  # the same harness runs CENet: one network shows it
         a.loop_steps, a.loop_rounds = 2, 1
+        a.scan_variant, a.scan_width, a.scan_scans, a.scan_points = "test", 256, 1, 16000
+        a.scan_stream = 1
     else:
         a.variant, a.grad_variant, a.parity_size = "base", "tiny", (64, 512)
         a.speed_sizes, a.reps, a.batch, a.steps = [(64, 2048), (64, 384)], 10, 32, 3
@@ -523,6 +566,8 @@ def main(argv=None) -> int:
         a.peer_size = (64, 2048)
         a.peer_networks = ("fidnet", "cenet")
         a.loop_steps, a.loop_rounds = 50, 3
+        a.scan_variant, a.scan_width, a.scan_scans, a.scan_points = "base", 2048, 3, None
+        a.scan_stream = 3
     names = [n for n in a.only.split(",") if n] or list(SECTIONS)
     bad = [n for n in names if n not in SECTIONS]
     if bad:
