@@ -42,10 +42,13 @@ things XLA would change are pinned. XLA contracts a product feeding a sum into o
 multiply-add (one rounding, not numpy's two), so every such product goes through
 `_exact`, which XLA cannot see through; and it turns a division by a scalar or a
 broadcast into a multiplication by the reciprocal, so such divisions go through `_div`.
-What remains are XLA's own float32 asin and exp, within an ulp of libm's: a row of Eq. 1
-can differ only where (1 - (pitch + |fov_down|) / fov) * H lies within about 1e-5 of an
-integer, and a TTA vote's argmax only where two classes' vote-averaged probabilities
-agree to about 1e-7 (none in the tests' scans; tests/test_inference_device.py).
+What remains are XLA's own float32 atan2, asin and exp, within an ulp of libm's: a
+column or row of Eq. 1 can differ only where the point's angle lies within an ulp of a
+pixel border, and a TTA vote's argmax only where two classes' vote-averaged probabilities
+agree to about 1e-7. None in the tests' scans at their 16 x 64 (tests/
+test_inference_device.py); at 64 x 2048 the shared KITTI scans hold 0, 2 and 2 such
+points (of 124k), whose pixels then hold other points: with a random network's nearly
+tied logits that moved 0, 54 and 31 labels (float32).
 """
 
 from __future__ import annotations
