@@ -172,13 +172,14 @@ def test_the_exported_scan_program_labels_as_the_predictor(predictor, scans, tra
 
 
 def test_the_scan_path_in_onnx_labels_as_the_predictor(predictor, scans, tmp_path):
-    """The whole path as ONNX (`export.export_scan_onnx`) in onnxruntime: its own check
-    passes and the edge scan (NaN, duplicates, the origin) gets the numpy path's labels."""
+    """The whole path as ONNX (`export.export_scan_onnx`) in onnxruntime: the edge scan
+    (NaN, duplicates, the origin, signed zeros) gets the numpy path's labels."""
     pytest.importorskip("jax2onnx", reason="the onnx extra is not installed")
     opts = dict(postprocess="knn", point_bucket=8192)
-    path = export.export_scan_onnx(predictor, tmp_path / "scan.onnx", 7000, **opts)
+    # (the export's own onnxruntime check: test_onnx's export-mode test)
+    path = export.export_scan_onnx(predictor, tmp_path / "scan.onnx", 7000, check=False, **opts)
     meta = json.loads(pathlib.Path(f"{path}.json").read_text())
-    assert meta["opset"] == export.SCAN_ONNX_OPSET and meta["check"]["mismatch"] <= 1e-3
+    assert meta["opset"] == export.SCAN_ONNX_OPSET and "check" not in meta
     edge = scans[-1]
     pts, ring = device.pad_inputs(edge, None, 8192)
     feed = {"points": pts, "n": np.asarray(len(edge), np.int32), "ring": ring}
