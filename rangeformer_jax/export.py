@@ -61,6 +61,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from rangeformer_jax import inference_device as device
 from rangeformer_jax.data import storage
 from rangeformer_jax.data.labels import IGNORE_ID
 from rangeformer_jax.models import cpu_kernels, numerics
@@ -132,11 +133,6 @@ def preprocessing_metadata(data) -> dict[str, Any]:
     }
 
 
-def _write_atomic(path, data: bytes) -> None:
-    """The whole file or nothing, on local disk or in a bucket (`storage.write_bytes`)."""
-    storage.write_bytes(path, data)
-
-
 def _write_metadata(path: pathlib.Path, meta: dict, class_names, data_config) -> None:
     """`<path>.json`: `meta` plus what every export records (class names, the ignore
     class, how to build the input)."""
@@ -195,7 +191,7 @@ def export_forward(
     with cpu_kernels.disabled():
         exported = jax.export.export(jax.jit(fn), **kw)(*args)
     path = storage.path(path)
-    _write_atomic(path, exported.serialize())
+    storage.write_bytes(path, exported.serialize())
     out_shapes = {
         k: list(v.shape) for k, v in exported.out_tree.unflatten(exported.out_avals).items()
     }
@@ -261,11 +257,8 @@ def _scan_function(predictor, num_points: int | None, overrides: dict, model=Non
     """(scan(points, n, ring) -> labels, the bucket N_max, the sidecar's entries) of the
     `Predictor`'s device program with its weights and TTA transforms as constants;
     `model`: the network to trace (default: the predictor's under `opts.dtype`)."""
-    from rangeformer_jax import inference_device as device
-
     opts = predictor.options(**{**overrides, "path": "device"})
-    bucket = int(opts.point_bucket)
-    n_max = int(np.ceil(max(int(num_points or bucket), 1) / bucket) * bucket)
+    n_max = device.bucket_size(num_points or opts.point_bucket, opts.point_bucket)
     spec = predictor.device_spec(opts)
     model = predictor.model_under(opts.dtype) if model is None else model
     variables = {"params": jax.device_get(predictor.params),
@@ -327,7 +320,7 @@ def export_scan_program(
     with cpu_kernels.disabled():
         exported = jax.export.export(jax.jit(scan), **kw)(*_scan_args(n_max))
     path = storage.path(path)
-    _write_atomic(path, exported.serialize())
+    storage.write_bytes(path, exported.serialize())
     meta = {"format": SCAN_FORMAT, **meta, "platforms": list(exported.platforms)}
     _write_metadata(path, meta, predictor.label_set.class_names, predictor.config.data)
     return path
@@ -372,7 +365,7 @@ def export_scan_onnx(
     proto = _traced_onnx(scan, _scan_args(n_max), ("points", "n", "ring"), ("labels",),
                          opset, "rangeformer_jax_scan")  # fmt: skip
     path = storage.path(path)
-    _write_atomic(path, proto.SerializeToString())
+    storage.write_bytes(path, proto.SerializeToString())
     meta = {"format": SCAN_ONNX_FORMAT, **meta, "opset": int(opset), "producer": _producer()}
     if check:
         pts, n = check_scan(n_max, predictor.config.data)
@@ -417,11 +410,7 @@ class ExportedScan:
             )
         if self.metadata.get("rows") == "ring" and ring is None:
             raise ValueError("exported scan program: its rows are by ring; pass each point's ring")
-        pts = np.zeros((self.bucket, 4), np.float32)
-        pts[:n] = points[:, :4]
-        rg = np.zeros(self.bucket, np.int32)
-        if ring is not None:
-            rg[:n] = np.asarray(ring, np.int64)
+        pts, rg = device.pad_inputs(points, ring, self.bucket)
         return np.asarray(self._call(pts, np.int32(n), rg))[:n]
 
 
@@ -596,7 +585,7 @@ def export_onnx(
 
     proto = onnx_model(model, params, batch_stats, image_shape, batch=batch, opset=opset)
     path = storage.path(path)
-    _write_atomic(path, proto.SerializeToString())
+    storage.write_bytes(path, proto.SerializeToString())
     names = output_names(model)
     shapes = {o.name: [d.dim_param or d.dim_value for d in o.type.tensor_type.shape.dim]
               for o in proto.graph.output}  # fmt: skip

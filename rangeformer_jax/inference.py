@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import queue
 import threading
 import time
@@ -310,7 +309,7 @@ class Predictor:
 
     def data_config(self, num_points: int, opts: Options) -> ml_collections.ConfigDict:
         """The `data` group for `pipeline.eval_record` (n_max padded to the point bucket)."""
-        n_max = int(math.ceil(max(num_points, 1) / opts.point_bucket) * opts.point_bucket)
+        n_max = device.bucket_size(num_points, opts.point_bucket)
         if n_max not in self._data_configs:
             d = ml_collections.ConfigDict(self.config.data.to_dict(), type_safe=False)
             d.n_max = n_max
@@ -579,7 +578,7 @@ class Predictor:
         """(n, points [N_max,4], ring [N_max]) host arrays of one checked scan, padded to
         its point bucket."""
         n = points.shape[0]
-        n_max = int(math.ceil(max(n, 1) / opts.point_bucket) * opts.point_bucket)
+        n_max = device.bucket_size(n, opts.point_bucket)
         return (n, *device.pad_inputs(points, ring, n_max))
 
     def _predict_device(

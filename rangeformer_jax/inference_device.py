@@ -474,6 +474,11 @@ def build_program(model, spec: Spec, cpu_fusion: str | None = None):
     return jax.jit(program, compiler_options=opts or None)
 
 
+def bucket_size(num_points: int, point_bucket: int) -> int:
+    """N_max of a scan of `num_points` points: the next multiple of `point_bucket`."""
+    return -(-max(int(num_points), 1) // int(point_bucket)) * int(point_bucket)
+
+
 def pad_inputs(points: np.ndarray, ring, n_max: int):
     """(points [n_max, 4] float32, ring [n_max] int32) zero-padded host arrays."""
     n = points.shape[0]
