@@ -8,9 +8,10 @@
 # task's index from the variables srun sets (SLURM_JOB_ID, SLURM_STEP_NODELIST,
 # SLURM_NTASKS, SLURM_PROCID, ...): no coordinator argument. Each task sees its host's
 # GPUs; the global batch (optim.batch_size, the paper's 32) is split over all of them.
-# The workdir must be shared by the hosts (a network file system: every process writes its
-# part of each checkpoint); the dataset may be a local copy, a shared folder or a bucket
-# (gs://, s3://: pip install -e ".[bucket]").
+# The workdir is a folder every host sees (a network file system: every process writes its
+# part of each checkpoint) or a bucket (gs://, s3://: pip install -e ".[bucket]"; each
+# process stages the checkpoints on its own disk and process 0 uploads them); the dataset
+# may be a local copy, a shared folder or a bucket.
 #SBATCH --job-name=rangeformer-kitti
 #SBATCH --nodes=4
 #SBATCH --ntasks-per-node=1

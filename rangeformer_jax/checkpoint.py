@@ -13,6 +13,9 @@ into a local staging folder, and the finished step is uploaded to WORKDIR/checkp
 <step>/ with a WORKDIR/checkpoints/<step>.complete marker written last: a step without
 its marker (an upload cut short) is never restored, and is replaced when that step is
 saved again. Opening such a workdir downloads its complete steps into the staging folder.
+In a run of several processes (a TPU pod's hosts, a cluster's nodes) each process stages
+the bucket's steps on its own disk and restores its shards from there; the state is
+replicated, so process 0 alone writes and uploads each step, and the others write nothing.
 
 A step that does not restore when a run resumes (garbled files) is moved, on disk or in the
 bucket, to WORKDIR/checkpoints.unrestorable/<step>: the run falls back to the step before
@@ -35,6 +38,7 @@ import jax
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
+from orbax.checkpoint._src.metadata import array_metadata_store  # no public name
 
 from rangeformer_jax import distributed
 from rangeformer_jax.data import storage
@@ -66,7 +70,16 @@ _NO_METRICS_FILTER = _NoMetricsWarningFilter()
 _SAVED_TYPES = (int, float, bytes, np.number, np.ndarray, str)
 
 
-def _state_handler() -> ocp.PyTreeCheckpointHandler:
+class _OneWriterValidator(array_metadata_store.Validator):
+    """Orbax's check of the arrays' metadata, for a step that one process of several
+    writes alone (a bucket's, staged per process): orbax takes one process's metadata in a
+    run of several for a write that lost the others."""
+
+    def _validate_process_count(self, *, ref_process_index: int) -> None:
+        pass
+
+
+def _state_handler(multiprocessing, one_writer: bool) -> ocp.PyTreeCheckpointHandler:
     """The train state's handler: orbax's own, except that each array is written whole by
     one replica. The state is replicated on every device; orbax's replica-parallel save
     would cut every leaf into one slice per device so that hosts write disjoint parts,
@@ -79,7 +92,12 @@ def _state_handler() -> ocp.PyTreeCheckpointHandler:
         *[(t, ocp.type_handlers.get_type_handler(t)) for t in _SAVED_TYPES],
         (jax.Array, array_handler),
     )
-    return ocp.PyTreeCheckpointHandler(type_handler_registry=registry)
+    validator = _OneWriterValidator() if one_writer else array_metadata_store.Validator()
+    return ocp.PyTreeCheckpointHandler(
+        type_handler_registry=registry,
+        multiprocessing_options=multiprocessing,
+        array_metadata_validator=validator,
+    )
 
 
 class Checkpoints:
@@ -96,6 +114,24 @@ class Checkpoints:
                 ),
             ]
         )
+        # `directory` as the user named it (messages); `local`: the folder orbax writes.
+        self.directory = storage.path(directory).absolute()
+        self.remote = self.directory if storage.is_url(self.directory) else None
+        self.local = self.directory
+        self._saved = False  # only a writer changes a bucket's steps
+        # A bucket's steps are staged on each process's own disk: each process's manager
+        # then works alone (its own barriers), and only process 0 writes.
+        self.staged_per_process = self.remote is not None and jax.process_count() > 1
+        self.writer = not self.staged_per_process or jax.process_index() == 0
+        if self.remote is not None:
+            self.local = _staging(self.remote)
+        multiprocessing = ocp.options.MultiprocessingOptions()
+        if self.staged_per_process:
+            me = jax.process_index()
+            multiprocessing = ocp.options.MultiprocessingOptions(
+                primary_host=me, active_processes={me}, barrier_sync_key_prefix=f"staged{me}"
+            )
+        self.multiprocessing = multiprocessing
         options = ocp.CheckpointManagerOptions(
             preservation_policy=policy,
             # best_fn is what makes orbax write each step's metrics and rank by them: without
@@ -104,17 +140,12 @@ class Checkpoints:
             best_mode="max",
             enable_async_checkpointing=async_save,
             create=True,
+            multiprocessing_options=multiprocessing,
         )
-        # `directory` as the user named it (messages); `local`: the folder orbax writes.
-        self.directory = storage.path(directory).absolute()
-        self.remote = self.directory if storage.is_url(self.directory) else None
-        self.local = self.directory
-        self._saved = False  # only a writer changes a bucket's steps
-        if self.remote is not None:
-            self.local = _staging(self.remote)
         logging.getLogger("absl").addFilter(_NO_METRICS_FILTER)  # idempotent (same object)
         registry = ocp.handlers.DefaultCheckpointHandlerRegistry()
-        state_handler, data_handler = _state_handler(), ocp.JsonCheckpointHandler()
+        state_handler = _state_handler(multiprocessing, self.staged_per_process)
+        data_handler = ocp.JsonCheckpointHandler(multiprocessing_options=multiprocessing)
         for args in (ocp.args.PyTreeSave, ocp.args.PyTreeRestore):
             registry.add("state", args, state_handler)
         for args in (ocp.args.JsonSave, ocp.args.JsonRestore):
@@ -137,6 +168,10 @@ class Checkpoints:
             (self.remote / f"{s}{COMPLETE_SUFFIX}").write_text("ok\n")
 
     def save(self, step: int, state: Any, data_state: Any, val_miou: float | None = None):
+        if not self.writer:
+            return  # process 0 writes the bucket's copy of the replicated state
+        if self.staged_per_process:
+            _check_replicated(state, self.directory)
         self._sync()  # the previous step to the bucket, before this one starts
         self._saved = True
         data_json = {"iterator": _jsonable(data_state)}
@@ -194,8 +229,9 @@ class Checkpoints:
                 (self.remote / f"{step}{COMPLETE_SUFFIX}").unlink(missing_ok=True)
                 storage.upload_tree(self.local / str(step), target)
                 (self.remote / str(step)).rmtree()
-                shutil.rmtree(self.local / str(step))
             log.warning("set checkpoint step %s aside in %s", step, target)
+        if self.remote is not None and (self.local / str(step)).exists():
+            shutil.rmtree(self.local / str(step))  # every process's staged copy
         ocp.multihost.sync_global_processes(f"rangeformer_set_aside_{step}")
         self.manager.reload()
 
@@ -224,16 +260,21 @@ def complete_steps(remote: storage.URLPath) -> set[int]:
 
 def _staging(remote: storage.URLPath) -> pathlib.Path:
     """A new local folder holding the bucket's complete steps, for orbax."""
-    if jax.process_count() > 1:
-        raise storage.StorageError(
-            f"{remote}: checkpoints in a bucket are written by one process here; with "
-            f"{jax.process_count()} processes use a shared file system for --workdir"
-        )
     storage.check_bucket(remote)
     local = pathlib.Path(tempfile.mkdtemp(prefix="rangeformer-ckpt-"))
     for s in sorted(complete_steps(remote)):
         storage.download_tree(remote / str(s), local / str(s))
     return local
+
+
+def _check_replicated(state, directory) -> None:
+    """Process 0 writes a bucket's steps alone: every array must be whole on it."""
+    for path, x in jax.tree_util.tree_leaves_with_path(state):
+        if isinstance(x, jax.Array) and not x.is_fully_replicated:
+            raise storage.StorageError(
+                f"{directory}: {jax.tree_util.keystr(path)} is sharded across processes; "
+                "checkpoints in a bucket hold replicated (data-parallel) states only"
+            )
 
 
 def _warn_unrestorable(step, directory, err: Exception) -> None:
@@ -318,11 +359,15 @@ def restore_variables(workdir: str | os.PathLike, step: int | str = "best", conf
     device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     restore_args = jax.tree.map(lambda _: ocp.ArrayRestoreArgs(sharding=device), abstract)
     ckpt = Checkpoints(workdir / CHECKPOINT_DIR, int(config.ckpt.keep), async_save=False)
+    mp = ckpt.multiprocessing  # each process alone where each reads its own staged copy
+    reader = ocp.Checkpointer(
+        ocp.PyTreeCheckpointHandler(multiprocessing_options=mp), multiprocessing_options=mp
+    )
     try:
         for s in _steps_to_try(ckpt, workdir, step):
             path = ckpt.local / str(s) / "state"  # a bucket's: its staging copy
             try:
-                variables = ocp.PyTreeCheckpointer().restore(
+                variables = reader.restore(
                     path,
                     args=ocp.args.PyTreeRestore(
                         abstract, restore_args=restore_args, partial_restore=True

@@ -1,7 +1,8 @@
 """Several `launch.py` processes as one run, each a real subprocess on loopback (gloo
 collectives), 2 CPU devices each, against one process with 4 devices: training, restoring
-checkpoints across process counts, a lost process, evaluation and prediction, and a
-coordinator that cannot start. Every subprocess has a timeout, so nothing can hang.
+checkpoints across process counts, a lost process, a run resumed, evaluated and predicted
+with its workdir in a bucket (the session's local GCS server), and a coordinator that
+cannot start. Every subprocess has a timeout, so nothing can hang.
 
 The one-process reference also runs with `mesh.distributed=True` (one process of one):
 its cross-device sums then go through gloo as the two processes' do, and the two runs are
@@ -17,6 +18,7 @@ import socket
 import subprocess
 import sys
 import time
+import uuid
 
 import jax
 import numpy as np
@@ -24,7 +26,7 @@ import pytest
 from conftest import in_flight, steps_done, subprocess_env
 
 from rangeformer_jax import checkpoint, distributed
-from rangeformer_jax.data import datasets, semantic_kitti
+from rangeformer_jax.data import datasets, semantic_kitti, storage
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("multiprocess")]
 REPO = pathlib.Path(__file__).resolve().parents[1]
@@ -92,11 +94,12 @@ def _slurm_environ(n: int, i: int, job_id: int) -> dict:
     return {k: str(v) for k, v in keys.items()}
 
 
-def _start(n, root, workdir, *extra, mode="train", distributed=True, slurm=False):
+def _start(n, root, workdir, *extra, mode="train", distributed=True, slurm=False, logs=None):
     """`n` processes of one run (n = 1: one process of 4 devices; `distributed` joins it
     to a coordinator of its own, as the reference does). `slurm`: the processes are given
     only what `srun` sets, and `--config.mesh.distributed=True` as
-    examples/slurm_train.sbatch has it; jax finds the coordinator, count and ids there."""
+    examples/slurm_train.sbatch has it; jax finds the coordinator, count and ids there.
+    `logs`: the local path the processes' log files begin with (default: `workdir`)."""
     port, procs = _free_port(), []
     job_id = _slurm_job_id() if slurm else None
     for i in range(n):
@@ -112,7 +115,7 @@ def _start(n, root, workdir, *extra, mode="train", distributed=True, slurm=False
                 f"--config.mesh.num_processes={n}",
                 f"--config.mesh.process_id={i}",
             ]
-        log = open(f"{workdir}.{mode}.{len(procs)}.log", "w")  # noqa: SIM115 - closed in _wait
+        log = open(f"{logs or workdir}.{mode}.{i}.log", "w")  # noqa: SIM115 - closed in _wait
         procs.append(subprocess.Popen(cmd, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT))
         procs[-1].log = log
     return procs
@@ -133,9 +136,9 @@ def _wait(procs, timeout=TIMEOUT_S) -> list[tuple[int, str]]:
     return out
 
 
-def _run(n, root, workdir, *extra, mode="train", distributed=True, slurm=False):
+def _run(n, root, workdir, *extra, mode="train", distributed=True, slurm=False, logs=None):
     results = _wait(
-        _start(n, root, workdir, *extra, mode=mode, distributed=distributed, slurm=slurm)
+        _start(n, root, workdir, *extra, mode=mode, distributed=distributed, slurm=slurm, logs=logs)
     )
     for i, (rc, log) in enumerate(results):
         assert rc == 0, f"process {i} of {n}: exit {rc}\n{log[-4000:]}"
@@ -158,17 +161,38 @@ def _losses(workdir) -> dict[int, float]:
     return {m["step"]: m["loss"] for m in _metrics(workdir) if m["split"] == "train"}
 
 
+def _to_bucket(local: pathlib.Path, url: str) -> storage.URLPath:
+    """A workdir on local disk as a bucket keeps it (checkpoint.py): each complete step with
+    its completion marker; a step orbax was writing (its temporary folder) as an upload
+    cut short, its files under the step's name and no marker."""
+    remote = storage.path(url)
+    for p in local.iterdir():
+        if p.is_file():
+            (remote / p.name).write_bytes(p.read_bytes())
+        elif p.name != "checkpoints":
+            storage.upload_tree(p, remote / p.name)
+    for p in (local / "checkpoints").iterdir():
+        step = p.name.split(".")[0]
+        storage.upload_tree(p, remote / "checkpoints" / step)
+        if p.name.isdigit():
+            (remote / "checkpoints" / f"{step}{checkpoint.COMPLETE_SUFFIX}").write_text("ok\n")
+    return remote
+
+
 @pytest.fixture(scope="module")
-def runs(synthetic_root, tmp_path_factory):
-    """(two processes' workdir, one process's workdir, logs), 4 steps each. The two-process
-    run loses a process: process 1 is frozen, then killed, while the step-4 checkpoint is
-    being written (checked to be unfinished: orbax's temporary directory); process 0 must
-    stop on its own. Both are then started again as SLURM starts a job's tasks (only
-    srun's variables, no coordinator, count or id of ours: jax reads them from
-    SLURM_STEP_NODELIST, SLURM_JOB_ID, SLURM_NTASKS, SLURM_PROCID) and finish the run; the
-    one-process reference trains meanwhile. logs: "lost" (what the loss left: process 0's
-    exit status, seconds to stop, log, and the checkpoints then) and "two" (the restart's
-    two processes)."""
+def runs(synthetic_root, tmp_path_factory, object_stores):
+    """(two processes' workdir, one process's workdir, logs, the bucket's workdir), 4 steps
+    each. The two-process run loses a process: process 1 is frozen, then killed, while the
+    step-4 checkpoint is being written (checked to be unfinished: orbax's temporary
+    directory); process 0 must stop on its own. What it left goes to a bucket as a pod's
+    run keeps it (`_to_bucket`: step 4 an upload cut short), and both processes are
+    started again there as SLURM starts a job's tasks (only srun's variables, no
+    coordinator, count or id of ours: jax reads them from SLURM_STEP_NODELIST,
+    SLURM_JOB_ID, SLURM_NTASKS, SLURM_PROCID) and finish the run with --workdir=gs://...:
+    each stages the bucket's steps on its own disk, process 0 alone writes. The bucket is
+    then copied back to the local workdir for the checks; the one-process reference
+    trains meanwhile. logs: "lost" (what the loss left: process 0's exit status, seconds
+    to stop, log, and the checkpoints then) and "two" (the restart's two processes)."""
     base = tmp_path_factory.mktemp("multiprocess")
     two, one = base / "two", base / "one"
     tb = "--config.train.tensorboard=True"
@@ -187,14 +211,20 @@ def runs(synthetic_root, tmp_path_factory):
     lost = {"rc0": rc0, "stop_s": time.time() - t0, "log0": log0, "half": half,
             "steps": steps_done(two), "in_flight": [p.name for p in in_flight(two)]}  # fmt: skip
     ref = _start(1, synthetic_root, one)
-    logs = {"lost": lost, "two": _run(2, synthetic_root, two, tb, slurm=True)}
+    remote = _to_bucket(two, f"gs://rangeformer/multiprocess-{uuid.uuid4().hex[:8]}")
+    shutil.rmtree(two)
+    restart = _run(2, synthetic_root, remote, tb, slurm=True, logs=base / "restart")
+    logs = {"lost": lost, "two": restart}
     ((rc, log),) = _wait(ref)
     assert rc == 0, f"the one-process run: exit {rc}\n{log[-4000:]}"
-    return two, one, logs
+    storage.download_tree(remote, two)
+    for marker in (two / "checkpoints").glob(f"*{checkpoint.COMPLETE_SUFFIX}"):
+        marker.unlink()  # the local copy as orbax keeps a workdir on disk
+    return two, one, logs, remote
 
 
 def test_two_processes_train_as_one_process_and_only_process_0_writes(runs):
-    two, one, logs = runs
+    two, one, logs, remote = runs
     # The same global batches in the same order: every step's loss and the final weights.
     assert _losses(two) == _losses(one) and len(_losses(two)) == 4
     _assert_same_params(two, one)
@@ -212,6 +242,8 @@ def test_two_processes_train_as_one_process_and_only_process_0_writes(runs):
     assert mesh["distributed"] is True and mesh["num_processes"] == -1
     restart = logs["two"]  # the IoU table: process 0 alone prints it
     assert "traffic-sign" in restart[0] and "traffic-sign" not in restart[1]
+    # The bucket's steps: the cut-short step 4 replaced by the restart's, both complete.
+    assert checkpoint.complete_steps(remote / "checkpoints") == {2, 4}
     assert steps_done(two) == [2, 4] and not in_flight(two)
 
 
@@ -227,7 +259,7 @@ def _resumable_copy(workdir, to, step):
 
 
 def test_a_two_process_checkpoint_resumes_in_one_process(runs, synthetic_root, tmp_path):
-    two, _, _ = runs
+    two, _, _, _ = runs
     resumed = _resumable_copy(two, tmp_path / "resumed", 2)
     (log,) = _run(1, synthetic_root, resumed)
     assert "resumed from step 2" in log
@@ -242,7 +274,7 @@ def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(r
     starts it) ignored the half-written checkpoint and resumed from the last complete one.
     That it then ended with the one-process run's losses, weights and metrics lines, each
     once, is the first test's check of the same workdir."""
-    _, _, logs = runs
+    _, _, logs, _ = runs
     lost = logs["lost"]
     assert lost["rc0"] != 0 and lost["stop_s"] < HEARTBEAT_S + 30
     log0 = lost["log0"]
@@ -253,11 +285,11 @@ def test_lost_process_stops_the_other_and_both_resume_from_the_last_checkpoint(r
 
 
 def test_eval_and_predict_split_the_scans_and_equal_one_process(runs, synthetic_root, tmp_path):
-    two, _, _ = runs
-    evaluated = tmp_path / "evaluated"
-    shutil.copytree(two, evaluated)
-    _run(2, synthetic_root, evaluated, mode="eval")
-    (result,) = [json.loads(p.read_text()) for p in (evaluated / "eval").glob("*.json")]
+    """From the bucket's workdir: each process reads the checkpoint from its own staged
+    copy, process 0 writes the result to the bucket."""
+    two, _, _, remote = runs
+    _run(2, synthetic_root, remote, mode="eval", logs=tmp_path / "w")
+    (result,) = [json.loads(p.read_text()) for p in (remote / "eval").glob("*.json")]
     # The one-process run's validation of the same checkpoint, to the last digit.
     step = result["settings"]["step"]
     (val,) = [m for m in _metrics(two) if m["split"] == "val" and m["step"] == step]
@@ -265,7 +297,7 @@ def test_eval_and_predict_split_the_scans_and_equal_one_process(runs, synthetic_
         assert result[key] == val[key], key
     assert result["num_scans"] == 2  # one scan in each process
     out = tmp_path / "labels"
-    _run(2, synthetic_root, evaluated, f"--output_dir={out}", mode="predict")
+    _run(2, synthetic_root, remote, f"--output_dir={out}", mode="predict", logs=tmp_path / "w")
     # Every scan's file once; their labels score as eval scored them.
     files = sorted(out.glob("sequences/*/predictions/*.label"))
     assert len(files) == 2 and len(list(out.glob("settings.json"))) == 1
