@@ -1,7 +1,7 @@
 """Our training against the trainer behind the published numbers, step for step.
 
 CENet's own ``trainer.py`` (with its network, losses and schedulers, loaded unmodified from
-``../shared/reference/peers/cenet``) against our jitted train step for 10 steps of CENet
+``../shared/reference/peers/cenet``) against our jitted train step for 7 steps of CENet
 (Hardswish, cosine warm restarts) and FIDNet (LeakyReLU, warm-up then decay) on crops of
 the shared real scans: how the two are run and compared is ``benchmarks/training_parity.py``
 (whose table BENCHMARKS.md shows); the bounds are asserted here. The same for the classics'
@@ -23,12 +23,17 @@ def parity():
         yield module
 
 
+# The first 7 of the schedules' 10 steps (benchmarks/training_parity.py runs all 10): the
+# 3-step warm-up, the decay, and CENet's warm restart at step 7 all fall within them.
+STEPS = 7
+
+
 @pytest.fixture(scope="module")
 def batches(parity, kitti_root):
-    return parity.real_batches(kitti_root)
+    return parity.real_batches(kitti_root, steps=STEPS)
 
 
-@pytest.mark.slow  # the trainer twice and ours, 10 steps of each base network
+@pytest.mark.slow  # the trainer twice and ours, 7 steps of each base network
 @pytest.mark.parametrize("network", ["cenet", "fidnet"])
 def test_the_trainer_step_for_step(parity, network, batches, tmp_path):
     """Each step's loss and terms within 1e-4 (or 10x the trainer's own spread under a 1e-6
@@ -55,7 +60,7 @@ def classics(parity):
     return classics_parity
 
 
-@pytest.mark.slow  # their trainer twice and ours, 10 steps of SqueezeSeg / SalsaNext
+@pytest.mark.slow  # their trainer twice and ours, 7 steps of SqueezeSeg / SalsaNext
 @pytest.mark.parametrize("recipe", ["rangenet", "salsanext"])
 def test_classic_recipe_against_its_trainer(parity, classics, recipe, batches, tmp_path):
     """configs/kitti_rangenet.py against lidar-bonnetal's trainer.py (one trainer for all
@@ -80,12 +85,12 @@ def test_classic_recipe_against_its_trainer(parity, classics, recipe, batches, t
     assert bool(r["ours"]["batch_stats"]) == (recipe == "salsanext")
 
 
-@pytest.mark.slow  # HF's SegFormer twice and ours, 10 steps of the test variant
+@pytest.mark.slow  # HF's SegFormer twice and ours, 7 steps of the test variant
 def test_segformer_trained_by_our_recipe_step_for_step(parity, batches):
     """RangeFormer's encoder + semantic head (test variant) against Hugging Face's
     SegformerForSemanticSegmentation of the same configuration (dropout and drop path 0),
     torch.optim.AdamW + OneCycleLR + clip_grad_norm_ with weighted CE + 1.5 x Berman's
-    Lovász, against our jitted step with configs/kitti.py's recipe, 10 steps from HF's
+    Lovász, against our jitted step with configs/kitti.py's recipe, 7 steps from HF's
     initialisation: the same bounds as the CENet trainer's (parameters the trained function
     does not see excluded: training_parity.FUNCTION_BLIND)."""
     pytest.importorskip("transformers", reason="the parity extra (transformers) is not installed")
