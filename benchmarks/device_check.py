@@ -38,8 +38,8 @@ the others, the rest skipped once ``--budget-s`` is spent:
    the numpy path's host rasterize + post-processing around the jitted forward against the
    device program from points to labels (``base``, 64x2048, RangePost 3 + kNN; ``--quick``:
    ``test`` at 64x256, one scan cut to 16000 points): host ms (target 2), program ms
-   against the paper's 37 ms, labels equal, and the stream's scans/s against 1 / program
-   time (target 0.95).
+   against the paper's 37 ms, points whose labels differ, and the stream's scans/s
+   against 1 / program time (target 0.95).
 
 Writes ``DIR/device_check.json`` (every figure, written again after each section, so a
 run that is cut off keeps what it measured) and ``DIR/device_check.md`` (the summary that
@@ -424,7 +424,7 @@ def scan_paths(a) -> dict:
     scans = [(s[0][: a.scan_points],) for s in scans]
     rows = bench_inference.paths(a.scan_variant, scans, a.scan_width, 1, 1, a.scan_stream)
     keys = ("path", "host_ms", "program_ms", "total_ms", "scans_per_s", "x_program",
-            "compile_s", "labels_equal")  # fmt: skip
+            "compile_s", "points_differ")  # fmt: skip
     return {"variant": a.scan_variant, "size": f"64x{a.scan_width}",
             "points": int(np.mean([len(s[0]) for s in scans])),
             "rows": [dict(zip(keys, row, strict=True)) for row in rows]}  # fmt: skip
@@ -508,10 +508,10 @@ def summary(res: dict) -> str:
             lines.append(f"{r['variant']} {r['size']}, {r['points']} points a scan:")
             lines += _table(
                 ("path", "host ms", "program / forward ms", "total ms", "scans/s",
-                 "scans/s x program s", "compile s", "labels = numpy's"),
+                 "scans/s x program s", "compile s", "points whose labels differ"),
                 [(x["path"], f"{x['host_ms']:.1f}", f"{x['program_ms']:.1f}",
                   f"{x['total_ms']:.1f}", f"{x['scans_per_s']:.2f}", f"{x['x_program']:.2f}",
-                  f"{x['compile_s']:.1f}", "yes" if x["labels_equal"] else "NO")
+                  f"{x['compile_s']:.1f}", str(x["points_differ"]))
                  for x in r["rows"]],
             )  # fmt: skip
         elif name == "train":

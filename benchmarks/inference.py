@@ -88,8 +88,8 @@ def latency(variant: str, scans, width: int, repeats: int) -> dict:
 
 def paths(variant: str, scans, width: int, repeats: int, votes: int, stream: int) -> list:
     """[(path, host ms, program / forward ms, total ms, scans/s, scans/s x program s,
-    compile s, labels equal to the numpy path's)] of both paths on the same predictor and
-    scans."""
+    compile s, points whose labels differ from the numpy path's (the most of one scan))]
+    of both paths on the same predictor and scans."""
     cfg = kitti.get_config(variant)
     cfg.model.dtype = compute_dtype()
     cfg.data.width = width
@@ -108,7 +108,7 @@ def paths(variant: str, scans, width: int, repeats: int, votes: int, stream: int
         t = time.perf_counter()
         first[path] = pred(pts_list[0], path=path)
         compile_s[path] = time.perf_counter() - t
-    same = bool(np.array_equal(first["numpy"], first["device"]))
+    differ = int(np.sum(first["numpy"] != first["device"]))
     host, prog, total = ({p: [] for p in both} for _ in range(3))
     # the paths alternate scan by scan, so that both see the same load on the machine
     for _ in range(repeats):
@@ -125,7 +125,7 @@ def paths(variant: str, scans, width: int, repeats: int, votes: int, stream: int
                 else:
                     host[path].append(tm["host"])
                     prog[path].append(program_s(pred, pts))
-            same &= bool(np.array_equal(got["numpy"], got["device"]))
+            differ = max(differ, int(np.sum(got["numpy"] != got["device"])))
     rate = {}
     seq = pts_list * stream
     for path in both:
@@ -140,7 +140,7 @@ def paths(variant: str, scans, width: int, repeats: int, votes: int, stream: int
     med = lambda v: 1e3 * float(np.median(v))  # noqa: E731
     return [
         (p, med(host[p]), med(prog[p]), med(total[p]), rate[p], rate[p] * med(prog[p]) / 1e3,
-         compile_s[p], same)
+         compile_s[p], differ)
         for p in both
     ]  # fmt: skip
 
@@ -192,16 +192,16 @@ def main():
     )
     print(
         "| model | TTA votes | path | host ms | program / forward ms | total ms | "
-        "scans/s | scans/s x program s | compile s | labels = numpy's |"
+        "scans/s | scans/s x program s | compile s | points whose labels differ |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
     for v in args.variants.split(","):
         for votes in (int(x) for x in args.tta.split(",")):
             rows = paths(v, scans[: args.scans], args.width, args.repeats, votes, args.stream)
-            for path, host, prog, total, rate, ratio, comp, same in rows:
+            for path, host, prog, total, rate, ratio, comp, differ in rows:
                 print(
                     f"| {v} | {votes} | {path} | {host:.1f} | {prog:.1f} | {total:.1f} | "
-                    f"{rate:.3f} | {ratio:.2f} | {comp:.1f} | {'yes' if same else 'NO'} |",
+                    f"{rate:.3f} | {ratio:.2f} | {comp:.1f} | {differ} |",
                     flush=True,
                 )
             best = min(rows, key=lambda r: r[3])[0]

@@ -31,7 +31,7 @@ def test_quick_run_writes_every_section(tmp_path, capsys):
     assert len(loop["alone_s"]) == len(loop["loop_s"]) == 1 and loop["ratio"] > 0
     scan = secs["scan"]["result"]
     assert [r["path"] for r in scan["rows"]] == ["numpy", "device"]
-    assert all(r["labels_equal"] and r["program_ms"] > 0 for r in scan["rows"])
+    assert all(r["points_differ"] == 0 and r["program_ms"] > 0 for r in scan["rows"])
     md = (tmp_path / "device_check.md").read_text()
     assert "## train" in md and "| STR Z=2 | 16x64 | 2 |" in md and "## loop" in md
     assert "test 64x256, 16000 points a scan:" in md
