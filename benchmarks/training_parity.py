@@ -659,7 +659,8 @@ def segformer_training_parity(batches) -> dict:
     config = segformer_config()
     model = models.build(config.model)
     x0 = jnp.asarray(batches[0]["range_image"])
-    target = model.init({"params": jax.random.key(0), "dropout": jax.random.key(1)}, x0)
+    # (jitted: op by op, the init forward takes three times as long on a CPU)
+    target = models.init_variables(model, jax.random.key(0), jax.random.key(1), x0.shape)
     target = jax.device_get(target)
     rem = jax.jit(lambda v, x: model.apply(v, x, False, method=lambda m, x, t: m.rem(x, t)))
     feats = [np.asarray(rem(target, b["range_image"])) for b in batches]

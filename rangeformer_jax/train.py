@@ -498,7 +498,11 @@ class MetricsLog:
             # A resumed run's first event hides the stopped run's events of the steps it
             # computes again (TensorBoard's purge: steps after the restored checkpoint).
             purge = None if resumed_at is None else resumed_at + 1
-            self.writer = _summary_writer()(str(events), purge_step=purge)
+            # tensorboardX names the file by the second and the host alone: a restart
+            # within the same second would overwrite the stopped run's file. The suffix
+            # keeps each start's file, in the order they started.
+            suffix = f".{time.time_ns()}"
+            self.writer = _summary_writer()(str(events), purge_step=purge, filename_suffix=suffix)
 
     def _up_to(self, step: int) -> str:
         """The file cut to the lines of steps up to `step`, the checkpoint a run resumes

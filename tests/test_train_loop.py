@@ -67,6 +67,19 @@ def test_interrupted_run_resumes_exactly(uninterrupted, run_config, synthetic_ro
     assert start.step == 3 and start.session_log.status == start.session_log.START
 
 
+def test_two_starts_in_one_second_keep_both_events_files(tmp_path):
+    """tensorboardX names an events file by the second: a restart within it must not
+    overwrite the stopped run's file (each start its own, in start order)."""
+    for resumed_at, value in ((None, 1.0), (1, 2.0)):
+        mlog = train.MetricsLog(tmp_path, tensorboard=True, resumed_at=resumed_at)
+        mlog.write(1, "train", {"loss": value})
+        mlog.close()
+    files = sorted((tmp_path / "tensorboard").glob("events.out.tfevents.*"))
+    assert len(files) == 2
+    losses = [[v.simple_value for e in _events(f) for v in e.summary.value] for f in files]
+    assert losses == [[1.0], [2.0]]
+
+
 def _events(path):
     """The Event protos of a TensorBoard events file (TFRecord framing: length, its CRC,
     the record, its CRC)."""
