@@ -181,10 +181,10 @@ def test_rangeformer_gradient_within_a_few_roundings_of_float32():
             return jnp.mean(out["logits"] ** 2)
 
         leaves = jax.tree_util.tree_leaves(jax.jit(jax.grad(loss))(v["params"]))
-        return jnp.concatenate([g.ravel() for g in leaves])
+        return np.concatenate([np.asarray(g, np.float64).ravel() for g in leaves])
 
     a, b = grads(f32), grads(mixed)
-    rel = float(jnp.linalg.norm(a - b) / jnp.linalg.norm(a))
+    rel = float(np.linalg.norm(a - b) / np.linalg.norm(a))
     assert 0.1 * U < rel < 8 * U, rel
     logits = [jax.jit(m.apply)(v, x)["logits"] for m in (f32, mixed)]
     assert float(jnp.max(jnp.abs(logits[0] - logits[1])) / jnp.max(jnp.abs(logits[0]))) < 2e-2

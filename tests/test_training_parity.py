@@ -141,7 +141,7 @@ def test_whole_loss_gradient_equals_float64_central_differences(batches):
     with jax.enable_x64(True):
         x = jnp.asarray(x_np, jnp.float64)
         rem = rangeformer.RangeEmbedding(dtype=jnp.float64, param_dtype=jnp.float64)
-        v = rem.init(jax.random.key(0), x, False)
+        v = jax.jit(lambda x: rem.init(jax.random.key(0), x, False))(x)
         readout = jnp.asarray(rng.normal(size=(5, 128, k)) / np.sqrt(128))
         targets = {
             "label": jnp.asarray(label),
@@ -171,14 +171,19 @@ def test_whole_loss_gradient_equals_float64_central_differences(batches):
         # Jitted: run op by op, the whole loss dispatches thousands of float64 ops 7 times.
         grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(*args)
         loss = jax.jit(loss)
-        leaves, tree = jax.tree.flatten(args)
+        # The directions and steps in numpy (float64): op by op in jax, each leaf's shape
+        # would compile its own small programs.
+        leaves, tree = jax.tree.flatten(jax.device_get(args))
+        g_leaves = [np.asarray(g) for g in jax.tree.leaves(grads)]
         for seed in range(3):
             r = np.random.default_rng(seed + 10)
-            d = tree.unflatten([jnp.asarray(r.normal(size=a.shape)) for a in leaves])
+            d = [r.normal(size=a.shape) for a in leaves]
             # small enough that no Lovász order or max-pool winner changes along the step
             eps = 1e-6
-            moved = [jax.tree.map(lambda a, b, t=t: a + t * b, args, d) for t in (eps, -eps)]
+            moved = [
+                tree.unflatten([a + t * b for a, b in zip(leaves, d, strict=True)])
+                for t in (eps, -eps)
+            ]
             fd = (loss(*moved[0]) - loss(*moved[1])) / (2 * eps)
-            pairs = zip(jax.tree.leaves(grads), jax.tree.leaves(d), strict=True)
-            exact = sum(jnp.vdot(g, u) for g, u in pairs)
-            assert abs(float(fd) - float(exact)) <= 1e-6 * abs(float(exact)), (seed, fd, exact)
+            exact = sum(float(np.vdot(g, u)) for g, u in zip(g_leaves, d, strict=True))
+            assert abs(float(fd) - exact) <= 1e-6 * abs(exact), (seed, fd, exact)
