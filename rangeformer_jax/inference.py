@@ -49,12 +49,13 @@ Decisions where the paper is silent:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import queue
 import threading
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import jax
@@ -221,6 +222,50 @@ def _softmax(logits: np.ndarray) -> np.ndarray:
     np.exp(z, out=z)
     z /= z.sum(axis=-1, keepdims=True)
     return z
+
+
+_END = object()
+
+
+def read_ahead(items: Iterable, read: Callable, depth: int = 1, name: str = "read-ahead"):
+    """(item, read(item), None), or (item, None, the exception `read` raised), for each of
+    `items` in order, with up to `depth` items read ahead in a thread while the caller works
+    on the one before (file reads, decoding and transfers to the device release the GIL).
+    An exception from iterating `items` itself comes last, as (None, None, exception). A
+    caller that stops early stops the thread at its next item."""
+    ready: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def put(x) -> bool:
+        while not stop.is_set():
+            try:
+                ready.put(x, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def produce():
+        try:
+            for item in items:
+                try:
+                    got = (item, read(item), None)
+                except BaseException as e:  # noqa: BLE001 - handed to the caller
+                    got = (item, None, e)
+                if not put(got):
+                    return
+        except BaseException as e:  # noqa: BLE001 - the items' own iterator failed
+            if not put((None, None, e)):
+                return
+        put(_END)
+
+    thread = threading.Thread(target=produce, name=name, daemon=True)
+    thread.start()
+    try:
+        while (got := ready.get()) is not _END:
+            yield got
+    finally:
+        stop.set()
 
 
 @dataclasses.dataclass
@@ -611,63 +656,41 @@ class Predictor:
         opts = self.options(**{**overrides, "path": "device"})
         program = self.device_program(opts)
         tta = jax.device_put(self.device_transforms(opts))
-        ready: queue.Queue = queue.Queue(maxsize=2)
-        stop = threading.Event()
         h = int(self.config.data.height)
 
-        def put(item) -> bool:
-            while not stop.is_set():
+        def prepare(k_item):
+            k, item = k_item
+            points, ring = item if isinstance(item, tuple) else (item, None)
+            name = f"{source or 'scan'} {k}"
+            points = _check_points(points)
+            if self.rows == "ring":
+                ring = datasets.require_ring(ring, name)
                 try:
-                    ready.put(item, timeout=0.1)
-                    return True
-                except queue.Full:
-                    continue
-            return False
+                    projection.ring_rows(ring, h, points.shape[0])
+                except ValueError as e:
+                    raise ValueError(f"{name}: {e}") from None
+            else:
+                ring = None
+            if opts.fit_check != "off":
+                self.check_fit(points, opts, name, ring)
+            n, pts, rg = self.device_inputs(points, ring, opts)
+            return n, jax.device_put((pts, np.int32(n), rg))
 
-        def produce():
-            try:
-                for k, item in enumerate(scans):
-                    points, ring = item if isinstance(item, tuple) else (item, None)
-                    name = f"{source or 'scan'} {k}"
-                    points = _check_points(points)
-                    if self.rows == "ring":
-                        ring = datasets.require_ring(ring, name)
-                        try:
-                            projection.ring_rows(ring, h, points.shape[0])
-                        except ValueError as e:
-                            raise ValueError(f"{name}: {e}") from None
-                    else:
-                        ring = None
-                    if opts.fit_check != "off":
-                        self.check_fit(points, opts, name, ring)
-                    n, pts, rg = self.device_inputs(points, ring, opts)
-                    if not put((n, jax.device_put((pts, np.int32(n), rg)))):
-                        return
-                put(None)
-            except BaseException as e:  # handed to the consumer, raised there
-                put(e)
-
-        thread = threading.Thread(target=produce, name="predictor-stream", daemon=True)
-        thread.start()
         pending = None
-        try:
-            while True:
-                item = ready.get()
-                if isinstance(item, BaseException):
+        ahead = read_ahead(enumerate(scans), prepare, depth=2, name="predictor-stream")
+        with contextlib.closing(ahead):  # the thread stops when the caller does
+            for _, got, error in ahead:
+                if error is not None:
                     if pending is not None:  # the scans before the bad one come out first
                         yield np.asarray(pending[1])[: pending[0]]
-                    raise item
-                if item is not None:
-                    n, (pts, n_dev, rg) = item
-                    out = program(self.params, self.batch_stats, pts, n_dev, rg, *tta)
+                    raise error
+                n, (pts, n_dev, rg) = got
+                out = program(self.params, self.batch_stats, pts, n_dev, rg, *tta)
                 if pending is not None:
                     yield np.asarray(pending[1])[: pending[0]]
-                if item is None:
-                    return
                 pending = (n, out)
-        finally:
-            stop.set()
-            thread.join(timeout=10)
+        if pending is not None:
+            yield np.asarray(pending[1])[: pending[0]]
 
     def __call__(self, points: np.ndarray, ring=None, **overrides) -> np.ndarray:
         """(N,) int32 train ids of points (N, >=4) x, y, z, intensity (any N), from the

@@ -6,7 +6,7 @@ files, and record how (OUT/settings.json, OUT/failures.txt).
 
 Each scan goes through `inference.Predictor.predict`, the path eval and the notebook
 take (numpy or device, `inference.path`); a thread reads scan k+1 while scan k is
-labelled (`_read_ahead`). Several processes split the scans (`distributed.shard`); each
+labelled (`inference.read_ahead`). Several processes split the scans (`distributed.shard`); each
 writes the files of its own scans and process 0 the run's records, after the gather.
 """
 
@@ -15,10 +15,8 @@ from __future__ import annotations
 import json
 import logging
 import pathlib
-import queue
 import sys
-import threading
-from collections.abc import Callable, Collection, Iterable, Iterator
+from collections.abc import Collection
 
 import numpy as np
 
@@ -35,41 +33,10 @@ from rangeformer_jax.commands import (
 )
 from rangeformer_jax.data import datasets, pipeline, semantic_kitti, sensors, storage
 from rangeformer_jax.data.point_files import expand_inputs, read_point_file, read_ring, scan_format
-from rangeformer_jax.inference import Predictor
+from rangeformer_jax.inference import Predictor, read_ahead
 
 log = logging.getLogger("rangeformer_jax")
-
-
-def _read_ahead(items: Iterable, read: Callable) -> Iterator[tuple]:
-    """(item, read(item), None) or (item, None, the exception it raised) for each item, in
-    order, with the next item read in a thread while the caller works on this one (file
-    reads and decoding release the GIL: they overlap the labelling of the scan before)."""
-    done: queue.Queue = queue.Queue(maxsize=1)
-    stop = threading.Event()
-
-    def produce():
-        for item in items:
-            try:
-                got = (item, read(item), None)
-            except BaseException as e:  # noqa: BLE001 - handed to the caller, who reports it
-                got = (item, None, e)
-            while not stop.is_set():
-                try:
-                    done.put(got, timeout=0.1)
-                    break
-                except queue.Full:
-                    continue
-            if stop.is_set():
-                return
-        done.put(None)
-
-    thread = threading.Thread(target=produce, name="predict-read-ahead", daemon=True)
-    thread.start()
-    try:
-        while (got := done.get()) is not None:
-            yield got
-    finally:
-        stop.set()
+READER = "predict-read-ahead"  # the read-ahead thread's name
 
 
 def _read_scan(ds, rec):
@@ -127,7 +94,8 @@ def predict_workdir(
     found: list[tuple[int, str | None, dict | None]] = []  # (scan, failure, fit)
     mine = distributed.shard(records)  # each scan in exactly one process
     bar = progress_bar(len(mine), f"predict {name}", cfg)
-    for (i, rec), read, error in _read_ahead(mine, lambda item: _read_scan(ds, item[1])):
+    reads = read_ahead(mine, lambda item: _read_scan(ds, item[1]), name=READER)
+    for (i, rec), read, error in reads:
         bar.update(1)
         try:
             if error is not None:
@@ -230,7 +198,7 @@ def predict_files(
         path = item[1]
         return read_point_file(path, scale), read_ring(path) if predictor.rows == "ring" else None
 
-    for (i, path), got, error in _read_ahead(mine, read):
+    for (i, path), got, error in read_ahead(mine, read, name=READER):
         bar.update(1)
         try:
             if error is not None:

@@ -438,10 +438,11 @@ def test_an_explicit_tta_votes_wins_in_every_mode_and_says_so(trained, tmp_path,
 
 
 def test_predict_reads_the_next_scan_while_this_one_is_labelled():
-    """`predict._read_ahead`: items in order, a read's exception handed over in its place
-    (the scan is reported, the next still read), and scan k+1 read before the caller is
-    done with scan k (the consumer waits for the read of the next item; without read-ahead
-    it would wait in vain)."""
+    """`inference.read_ahead` (predict's and `Predictor.stream`'s): items in order, a read's
+    exception handed over in its place (the scan is reported, the next still read), scan
+    k+1 read before the caller is done with scan k (the consumer waits for the read of the
+    next item; without read-ahead it would wait in vain), an iterator that fails ends the
+    items with its exception instead of leaving the caller waiting."""
     import threading
 
     started = {k: threading.Event() for k in range(4)}
@@ -453,15 +454,23 @@ def test_predict_reads_the_next_scan_while_this_one_is_labelled():
         return k * 10
 
     got = []
-    for k, value, error in predict._read_ahead(range(4), read):
+    for k, value, error in inference.read_ahead(range(4), read, name=predict.READER):
         if k < 3:
             assert started[k + 1].wait(timeout=10), f"item {k + 1} not read ahead"
         got.append((k, value, type(error).__name__ if error else None))
     assert got == [(0, 0, None), (1, 10, None), (2, None, "OSError"), (3, 30, None)]
+
+    def failing():
+        yield 1
+        raise ValueError("listing failed")
+
+    got = list(inference.read_ahead(failing(), lambda k: k))
+    assert got[0] == (1, 1, None) and got[1][:2] == (None, None) and len(got) == 2
+    assert isinstance(got[1][2], ValueError)
     # a consumer that stops early leaves no thread waiting
-    for _ in predict._read_ahead(range(100), lambda k: k):
+    for _ in inference.read_ahead(range(100), lambda k: k, name=predict.READER):
         break
-    alive = lambda: [t for t in threading.enumerate() if t.name == "predict-read-ahead"]  # noqa: E731
+    alive = lambda: [t for t in threading.enumerate() if t.name == predict.READER]  # noqa: E731
     for _ in range(100):
         if not alive():
             break
