@@ -270,6 +270,12 @@ def inference_config() -> ml_collections.ConfigDict:
     # CPU_FUSIONS: xla, xnnpack, ynnpack, onednn); None = options.CPU_FUSION_DEFAULT, the
     # cpu_inference benchmark's choice (BENCHMARKS.md).
     c.cpu_fusion = config_dict.placeholder(str)
+    # Where a scan is labelled (inference.PATHS): "numpy", the reference (host rasterize and
+    # post-processing around the jitted forward), or "device", one jitted program from
+    # points to labels (inference_device.py; the one to use on an accelerator, and on a
+    # CPU with TTA votes: BENCHMARKS.md "Inference latency"). Predict and the notebook take
+    # it; eval scores on the numpy path, whose record the pixel scores need.
+    c.path = "numpy"
     return c
 
 

@@ -152,9 +152,10 @@ def evaluate(
         if scan["semantic"] is None:
             found.append((i, "unlabelled", None))
             continue
+        # (the numpy path whatever inference.path says: pixel scores need its record)
         res = predictor.predict(
             scan["points"], scan["semantic"], scan["instance"], source=str(rec.scan_path),
-            ring=scan["ring"],
+            ring=scan["ring"], path="numpy",
         )  # fmt: skip
         one = _Scores(ds.label_set, predictor.panoptic)
         one.add(res, scan["semantic"], scan["instance"], scan.get("raw"))

@@ -242,6 +242,22 @@ def test_predict_mode_files_one_uint32_per_point(trained, synthetic_root, tmp_pa
         raw = np.fromfile(path, np.uint32)
         assert set(np.unique(raw & 0xFFFF).tolist()) <= valid_raw
         assert np.all(raw >> 16 == 0)  # semantic model: no instance bits
+    # inference.path=device: predict labels each scan with one device program, the same
+    # files; eval still scores on the numpy path (its record), the same numbers
+    import ml_collections
+
+    c = ml_collections.ConfigDict(cfg.to_dict())
+    c.inference.path = "device"
+    assert predict.predict_workdir(c, workdir, tmp_path / "device", split="val") == []
+    assert json.loads((tmp_path / "device" / "settings.json").read_text())["path"] == "device"
+    for f in ("000000", "000001"):
+        rel = pathlib.Path("sequences", "01", "predictions", f"{f}.label")
+        assert (tmp_path / "device" / rel).read_bytes() == (tmp_path / rel).read_bytes()
+    on_device = evaluation.evaluate_workdir(c, workdir, max_scans=1)
+    assert (
+        on_device["point_confusion"]
+        == evaluation.evaluate_workdir(cfg, workdir, max_scans=1)["point_confusion"]
+    )
 
 
 def test_predict_corrupted_scan_is_reported_and_skipped(
