@@ -72,8 +72,8 @@ _SAVED_TYPES = (int, float, bytes, np.number, np.ndarray, str)
 
 class _OneWriterValidator(array_metadata_store.Validator):
     """Orbax's check of the arrays' metadata, for a step that one process of several
-    writes alone (a bucket's, staged per process): orbax takes one process's metadata in a
-    run of several for a write that lost the others."""
+    writes alone (a bucket's, staged per process): orbax's own refuses metadata from one
+    process in a run of several, which elsewhere means the others' writes were lost."""
 
     def _validate_process_count(self, *, ref_process_index: int) -> None:
         pass

@@ -180,7 +180,7 @@ def _to_bucket(local: pathlib.Path, url: str) -> storage.URLPath:
 
 
 @pytest.fixture(scope="module")
-def runs(synthetic_root, tmp_path_factory, object_stores):
+def runs(synthetic_root, tmp_path_factory, request):
     """(two processes' workdir, one process's workdir, logs, the bucket's workdir), 4 steps
     each. The two-process run loses a process: process 1 is frozen, then killed, while the
     step-4 checkpoint is being written (checked to be unfinished: orbax's temporary
@@ -192,7 +192,14 @@ def runs(synthetic_root, tmp_path_factory, object_stores):
     each stages the bucket's steps on its own disk, process 0 alone writes. The bucket is
     then copied back to the local workdir for the checks; the one-process reference
     trains meanwhile. logs: "lost" (what the loss left: process 0's exit status, seconds
-    to stop, log, and the checkpoints then) and "two" (the restart's two processes)."""
+    to stop, log, and the checkpoints then) and "two" (the restart's two processes).
+    Without the bucket extra the restart runs on local disk (the bucket's workdir is then
+    the local one)."""
+    try:
+        request.getfixturevalue("object_stores")
+        bucket = f"gs://rangeformer/multiprocess-{uuid.uuid4().hex[:8]}"
+    except pytest.skip.Exception:
+        bucket = None
     base = tmp_path_factory.mktemp("multiprocess")
     two, one = base / "two", base / "one"
     tb = "--config.train.tensorboard=True"
@@ -211,15 +218,18 @@ def runs(synthetic_root, tmp_path_factory, object_stores):
     lost = {"rc0": rc0, "stop_s": time.time() - t0, "log0": log0, "half": half,
             "steps": steps_done(two), "in_flight": [p.name for p in in_flight(two)]}  # fmt: skip
     ref = _start(1, synthetic_root, one)
-    remote = _to_bucket(two, f"gs://rangeformer/multiprocess-{uuid.uuid4().hex[:8]}")
-    shutil.rmtree(two)
+    remote = two
+    if bucket is not None:
+        remote = _to_bucket(two, bucket)
+        shutil.rmtree(two)
     restart = _run(2, synthetic_root, remote, tb, slurm=True, logs=base / "restart")
     logs = {"lost": lost, "two": restart}
     ((rc, log),) = _wait(ref)
     assert rc == 0, f"the one-process run: exit {rc}\n{log[-4000:]}"
-    storage.download_tree(remote, two)
-    for marker in (two / "checkpoints").glob(f"*{checkpoint.COMPLETE_SUFFIX}"):
-        marker.unlink()  # the local copy as orbax keeps a workdir on disk
+    if bucket is not None:
+        storage.download_tree(remote, two)
+        for marker in (two / "checkpoints").glob(f"*{checkpoint.COMPLETE_SUFFIX}"):
+            marker.unlink()  # the local copy as orbax keeps a workdir on disk
     return two, one, logs, remote
 
 
@@ -243,7 +253,8 @@ def test_two_processes_train_as_one_process_and_only_process_0_writes(runs):
     restart = logs["two"]  # the IoU table: process 0 alone prints it
     assert "traffic-sign" in restart[0] and "traffic-sign" not in restart[1]
     # The bucket's steps: the cut-short step 4 replaced by the restart's, both complete.
-    assert checkpoint.complete_steps(remote / "checkpoints") == {2, 4}
+    if storage.is_url(remote):
+        assert checkpoint.complete_steps(remote / "checkpoints") == {2, 4}
     assert steps_done(two) == [2, 4] and not in_flight(two)
 
 
