@@ -227,6 +227,7 @@ def _result(scores: _Scores, predictor, label_set, name, n_scans, n_unlabelled, 
         "split": name,
         "step": None if step is None else int(step),
         **predictor.settings(),
+        "path": "numpy",  # what scored, whatever inference.path says (above)
     }
     res["table"] = table
     return res

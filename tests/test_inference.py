@@ -254,6 +254,7 @@ def test_predict_mode_files_one_uint32_per_point(trained, synthetic_root, tmp_pa
         rel = pathlib.Path("sequences", "01", "predictions", f"{f}.label")
         assert (tmp_path / "device" / rel).read_bytes() == (tmp_path / rel).read_bytes()
     on_device = evaluation.evaluate_workdir(c, workdir, max_scans=1)
+    assert on_device["settings"]["path"] == "numpy"  # what scored
     assert (
         on_device["point_confusion"]
         == evaluation.evaluate_workdir(cfg, workdir, max_scans=1)["point_confusion"]
