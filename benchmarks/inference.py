@@ -42,7 +42,6 @@ except ModuleNotFoundError:  # run as `python benchmarks/inference.py`
     import common
 
 import jax
-import jax.numpy as jnp
 
 from benchmarks import postprocess as bench_pp  # scan loading and the kNN timing
 from configs import kitti
@@ -57,15 +56,18 @@ def compute_dtype() -> str:
     return "cpu_auto" if jax.default_backend() == "cpu" else "bfloat16"
 
 
+def _init(model, h: int, w: int) -> dict:
+    # models.init_variables: the one init program per network (its least-optimised compile),
+    # shared with every other caller of an equal network; key(0) draws PRNGKey(0)'s values.
+    return models.init_variables(model, jax.random.key(0), jax.random.key(1), (1, h, w, 6))
+
+
 def latency(variant: str, scans, width: int, repeats: int) -> dict:
     cfg = kitti.get_config(variant)
     cfg.model.dtype = compute_dtype()
     cfg.data.width = width
     model = models.build(cfg.model)
-    shape = (3, cfg.data.height, width, 6)
-    variables = jax.jit(lambda r: model.init(r, jnp.zeros(shape), train=False))(
-        jax.random.PRNGKey(0)
-    )
+    variables = _init(model, cfg.data.height, width)
     pred = inference.Predictor(
         model, variables["params"], variables.get("batch_stats", {}), cfg,
         num_sub=3, postprocess="knn", tta_votes=1,
@@ -94,9 +96,7 @@ def paths(variant: str, scans, width: int, repeats: int, votes: int, stream: int
     cfg.model.dtype = compute_dtype()
     cfg.data.width = width
     model = models.build(cfg.model)
-    variables = jax.jit(lambda r: model.init(r, jnp.zeros((3, 64, width, 6)), train=False))(
-        jax.random.PRNGKey(0)
-    )
+    variables = _init(model, 64, width)
     pred = inference.Predictor(
         model, variables["params"], variables.get("batch_stats", {}), cfg,
         num_sub=3, postprocess="knn", tta_votes=votes, fit_check="off",

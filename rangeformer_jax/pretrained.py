@@ -21,6 +21,7 @@ tensors) raises :class:`WeightsError`, one line naming the file and the reason.
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import pickle
 import zipfile
@@ -139,10 +140,31 @@ def load_variables(
     tensors when the caller has read them already. Raises WeightsError when the source fits
     another network (nothing maps, or tensors of the wrong shape; with `strict`, also keys
     the network does not have)."""
+    loaded = load(path, model_config, variables, state_dict, strict)
+    return loaded.variables, loaded.report
+
+
+@dataclasses.dataclass(frozen=True)
+class Loaded:
+    """What `load` made of a source: `variables` as `load_variables` returns them, its
+    `report`, the `missing` leaves (ours that no tensor wrote: as given in `variables`,
+    zeros where those were shapes) and the source's tensors (None for a workdir)."""
+
+    variables: dict
+    report: str
+    missing: tuple[str, ...]
+    state_dict: Mapping | None
+
+
+def load(
+    path, model_config, variables: Mapping, state_dict: Mapping | None = None,
+    strict: bool = False,
+) -> Loaded:  # fmt: skip
+    """`load_variables`, saying also which of our leaves the source did not hold."""
     path = storage.path(path)
     name = str(model_config.name)
-    if is_workdir(path):
-        return _from_workdir(path, model_config, variables)
+    if is_workdir(path):  # every variable or an error
+        return Loaded(*_from_workdir(path, model_config, variables), (), None)
     if state_dict is None and storage.is_url(path):
         with storage.local_copy(path) as local:  # torch / safetensors read files
             try:
@@ -169,7 +191,7 @@ def load_variables(
     summary = f"init_from {path} ({name}, {len(state_dict)} tensors)\n" + report.summary()
     if strict and report.unexpected:
         raise WeightsError(f"{path}: keys that are not {name}'s:\n{summary}")
-    return new, summary
+    return Loaded(new, summary, tuple(report.missing), state_dict)
 
 
 def _from_workdir(path: pathlib.Path, model_config, variables: Mapping) -> tuple[dict, str]:

@@ -84,10 +84,9 @@ def import_checkpoint(config, path, workdir) -> dict:
     storage.makedirs(workdir)
     mesh = train.make_mesh(config)
     tx = train.make_optimizer(config, train.total_steps(config, 1), 1)
-    state, shardings = train.create_train_state(config, models.build(config.model), tx, mesh)
     # the file's tensors as read above: not read a second time
-    state, report = train.init_from(
-        config, state, shardings, workdir, state_dict=state_dict, strict=True
+    state, _, report = train.initial_state(
+        config, models.build(config.model), tx, mesh, workdir, state_dict=state_dict, strict=True
     )
     info = {
         "source": str(path.absolute()),

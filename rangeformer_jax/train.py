@@ -91,9 +91,12 @@ class TrainState(flax.struct.PyTreeNode):
     rng: jax.Array
 
 
-def init_state(model, tx, rng, shape) -> TrainState:
+def init_state(model, tx, rng, shape, variables=None) -> TrainState:
+    """The state at step 0: `variables` ({"params", "batch_stats"}) or, without them, the
+    model's initialisation for inputs of `shape`."""
     params_rng, dropout_rng, state_rng = jax.random.split(rng, 3)
-    variables = models.init_variables(model, params_rng, dropout_rng, shape)
+    if variables is None:
+        variables = models.init_variables(model, params_rng, dropout_rng, shape)
     # Jitted when called eagerly too: op by op it dispatches one op per leaf.
     opt_init = jax.jit(tx.init, compiler_options=models.run_once_options(rng))
     return TrainState(
@@ -105,18 +108,52 @@ def init_state(model, tx, rng, shape) -> TrainState:
     )
 
 
-def create_train_state(config, model, tx, mesh: Mesh) -> tuple[TrainState, Any]:
+def create_train_state(config, model, tx, mesh: Mesh, variables=None) -> tuple[TrainState, Any]:
     """The train state of `init_state`, replicated on the mesh: (state, shardings).
 
     Its parts are computed on one device by programs that depend on the model (and the
     optimizer) alone, then placed on the mesh: runs on other meshes, process counts or
     batch sizes share their compiles (the init program is the larger one to compile)."""
     rng = jax.random.PRNGKey(config.train.seed)
-    host = jax.device_get(init_state(model, tx, rng, models.input_shape(config.data)))
+    host = jax.device_get(init_state(model, tx, rng, models.input_shape(config.data), variables))
     shardings = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec()), host)
     # Every process holds the same values: each builds its devices' copies from them.
     place = lambda x, s: jax.make_array_from_callback(np.shape(x), s, lambda i: x[i])  # noqa: E731
     return jax.tree.map(place, host, shardings), shardings
+
+
+def abstract_train_state(config, model, tx, mesh: Mesh) -> tuple[TrainState, Any]:
+    """(`create_train_state`'s state as shapes and dtypes, its shardings), computing
+    nothing: what a checkpoint is restored into, or weights are converted against."""
+    rng = jax.random.PRNGKey(config.train.seed)
+    shape = models.input_shape(config.data)
+    abstract = jax.eval_shape(lambda r: init_state(model, tx, r, shape), rng)
+    shardings = jax.tree.map(lambda _: NamedSharding(mesh, PartitionSpec()), abstract)
+    return abstract, shardings
+
+
+def initial_state(config, model, tx, mesh: Mesh, workdir, **load_options):
+    """(the state a run starts from, its shardings, `model.init_from`'s report or None):
+    the model's initialisation, with the weights of `model.init_from` over it (`init_from`).
+    A source that holds every variable is converted against their shapes alone: the
+    random initialisation it would replace is then never computed (its compile costs
+    seconds on a CPU). `load_options` go to `pretrained.load`."""
+    if not config.model.init_from:
+        return (*create_train_state(config, model, tx, mesh), None)
+    abstract, _ = abstract_train_state(config, model, tx, mesh)
+    shapes = {"params": abstract.params, "batch_stats": abstract.batch_stats}
+    loaded = pretrained.load(config.model.init_from, config.model, shapes, **load_options)
+    if loaded.missing:  # the leaves it lacks keep the model's initialisation
+        state, shardings = create_train_state(config, model, tx, mesh)
+        if loaded.state_dict is not None:
+            load_options["state_dict"] = loaded.state_dict
+        state, report = init_from(config, state, shardings, workdir, **load_options)
+        return state, shardings, report
+    as_dtype = lambda x, a: np.asarray(x, a.dtype)  # noqa: E731
+    variables = jax.tree.map(as_dtype, loaded.variables, shapes)
+    state, shardings = create_train_state(config, model, tx, mesh, variables)
+    _report(loaded.report, workdir)
+    return state, shardings, loaded.report
 
 
 RUN_ONCE_OPTIONS = models.RUN_ONCE_OPTIONS
@@ -641,12 +678,16 @@ def init_from(
     new, report = pretrained.load_variables(
         config.model.init_from, config.model, current, **load_options
     )
-    if distributed.is_primary():
-        print(report, flush=True)
-        (workdir / pretrained.REPORT_FILE).write_text(report + "\n")
+    _report(report, workdir)
     params = _place(new["params"], state.params, shardings.params)
     stats = _place(new.get("batch_stats", {}), state.batch_stats, shardings.batch_stats)
     return state.replace(params=params, batch_stats=stats), report
+
+
+def _report(report: str, workdir) -> None:
+    if distributed.is_primary():
+        print(report, flush=True)
+        (workdir / pretrained.REPORT_FILE).write_text(report + "\n")
 
 
 def _place(tree, like, shardings):
@@ -699,13 +740,14 @@ def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
     evaluation.check_scorable(config.data, "val")
     model = models.build(config.model)
     tx = make_optimizer(config, steps, loader.steps_per_epoch)
-    state, shardings = create_train_state(config, model, tx, mesh)
     ckpt = checkpoint.Checkpoints(
         workdir / checkpoint.CHECKPOINT_DIR, config.ckpt.keep, config.ckpt.async_save
     )
+    # Restored into the state's shapes: a resumed run never computes the initialisation.
+    state, shardings = abstract_train_state(config, model, tx, mesh)
     state, resumed = _restore(ckpt, state, shardings, loader)
-    if config.model.init_from and not resumed:
-        state, _ = init_from(config, state, shardings, workdir)
+    if not resumed:
+        state, shardings, _ = initial_state(config, model, tx, mesh, workdir)
     step_fn = make_train_step(config, model, tx, mesh, shardings)
     at = int(jax.device_get(state.step))
     mlog = MetricsLog(workdir, config.train.tensorboard, resumed_at=at if resumed else None)
