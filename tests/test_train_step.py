@@ -94,6 +94,12 @@ def test_eight_devices_follow_the_one_device_trajectory(network):
         state = jax.device_get(train.create_train_state(c, model, tx, mesh1)[0])
         n = jax.device_count()
         state = jax.tree.map(lambda x: np.broadcast_to(x, (n,) + np.shape(x)), state)
+        # laid out over the devices as the step's outputs are: numpy inputs would make the
+        # second call trace the step again (pmap keys its trace on the input sharding)
+        over = jax.sharding.Mesh(np.asarray(jax.devices()), ("batch",))
+        state = jax.device_put(
+            state, jax.sharding.NamedSharding(over, jax.sharding.PartitionSpec("batch"))
+        )
         step = jax.pmap(
             functools.partial(
                 train.train_step, model=pmodel, tx=tx, loss_config=c.loss, axis_name="batch"
