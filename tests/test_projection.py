@@ -295,12 +295,15 @@ def test_rasterize_properties(pts, dup, width):
     assert proj.mask[proj.v[proj.in_view], proj.u[proj.in_view]].all()
     assert (proj.image[~proj.mask] == 0).all()
     np.testing.assert_array_equal(proj.label[proj.mask], idx)
-    # the winner is the closest point of its pixel
+    # the winner is the closest point of its pixel, by the float32 range LaserScan computes
+    # (x^2 + y^2) + z^2: against a float64 norm, coordinates near 1e-23 (squares below
+    # float32's subnormals) would compare rounding, not order
     depth = proj.image[..., 3]
+    x, y, z = pts[:, :3].T
+    with np.errstate(over="ignore", under="ignore", invalid="ignore"):
+        r32 = np.sqrt(x * x + y * y + z * z)
     for i in np.flatnonzero(proj.in_view):
-        assert depth[proj.v[i], proj.u[i]] <= np.float32(
-            np.linalg.norm(pts[i, :3].astype(np.float64))
-        ) * (1 + 1e-6)
+        assert depth[proj.v[i], proj.u[i]] <= r32[i]
 
 
 # ----------------------------------------------------------------------------- rows by ring
