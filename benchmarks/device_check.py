@@ -206,10 +206,14 @@ def forward(a) -> dict:
     if jax.default_backend() == "gpu":
         runs.append(("bfloat16", "cudnn", None))
     nets = {(dt, impl): _model(a, dt, impl) for dt, impl, _ in runs}
-    variables = _init(nets[("float32", "xla")], 16, 64, 6)
+    # Committed to the device as the parity section's inputs are: jit keys its programs on
+    # that too, and at the parity size the two sections then share them.
+    dev = jax.devices()[0]
+    variables = jax.device_put(_init(nets[("float32", "xla")], 16, 64, 6), dev)
     hf = _hf_peer(a)
     for h, w in a.speed_sizes:
         e = jax.random.normal(jax.random.key(1), (1, h, w, VARIANTS[a.variant]["rem_features"][-1]))
+        e = jax.device_put(e, dev)
         for dtype, impl, precision in runs:
             m = nets[(dtype, impl)]
             f = _logits(m)

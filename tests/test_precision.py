@@ -148,18 +148,15 @@ def test_every_network_runs_its_matmuls_on_bf16_operands_and_returns_float32(
         return jnp.mean(out["logits"] ** 2) + sum(jnp.mean(a**2) for a in out["aux_logits"])
 
     for m, want_fwd, want_grad in ((f32, 0.0, 0.0), (mixed, fwd_share, grad_share)):
-        fwd = _matmul_flops(
-            jax.make_jaxpr(lambda v_, x_, m=m: m.apply(v_, x_)["logits"])(v, x).jaxpr
-        )
-        grad = _matmul_flops(jax.make_jaxpr(jax.grad(lambda p, m=m: loss(p, m)))(v["params"]).jaxpr)
+        fwd_jaxpr = jax.make_jaxpr(lambda v_, x_, m=m: m.apply(v_, x_)["logits"])(v, x)
+        grad_jaxpr = jax.make_jaxpr(jax.grad(lambda p, m=m: loss(p, m)))(v["params"])
+        fwd, grad = _matmul_flops(fwd_jaxpr.jaxpr), _matmul_flops(grad_jaxpr.jaxpr)
         for what, acc, want in (("forward", fwd, want_fwd), ("gradient", grad, want_grad)):
             share = acc["bf16"] / (acc["bf16"] + acc["other"])
             assert share >= want and (want > 0 or share == 0), (module.__name__, what, share)
-    # (shapes only: float32 logits and float32 gradients)
-    out = jax.eval_shape(mixed.apply, v, x)
-    assert out["logits"].dtype == jnp.float32
-    grads = jax.eval_shape(jax.grad(lambda p: loss(p, mixed)), v["params"])
-    assert {g.dtype for g in jax.tree_util.tree_leaves(grads)} == {jnp.dtype(jnp.float32)}
+    # (the mixed policy's jaxprs, last in the loop: float32 logits and float32 gradients)
+    assert [a.dtype for a in fwd_jaxpr.out_avals] == [jnp.dtype(jnp.float32)]
+    assert {a.dtype for a in grad_jaxpr.out_avals} == {jnp.dtype(jnp.float32)}
 
 
 @pytest.mark.slow  # trains or compiles a real-size program: out of the fast subset

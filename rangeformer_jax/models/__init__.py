@@ -116,11 +116,25 @@ def input_shape(data_config, batch: int = 1) -> tuple[int, int, int, int]:
 
 def init_variables(model, params_rng: jax.Array, dropout_rng: jax.Array, shape) -> dict:
     """{"params", "batch_stats"} of `model` for inputs of `shape` (traceable, so that
-    `jax.eval_shape` gives their structure without computing them)."""
-    options = run_once_options(params_rng)
-    return reused(_init_program, model, tuple(int(d) for d in shape), options is not None)(
-        params_rng, dropout_rng
-    )
+    `jax.eval_shape` gives their structure without computing them). The keys may be typed
+    (`jax.random.key`) or raw (`jax.random.PRNGKey`): equal bits give equal variables."""
+    shape = tuple(int(d) for d in shape)
+    if run_once_options(params_rng) is None:  # inside another trace
+        return reused(_init_program, model, shape, None)(params_rng, dropout_rng)
+    # Called with the keys' bits, rewrapped inside: typed and raw keys share one program.
+    impl = _key_impl(params_rng)
+    data = [jax.random.key_data(k) if _is_typed(k) else k for k in (params_rng, dropout_rng)]
+    return reused(_init_program, model, shape, impl)(*data)
+
+
+def _is_typed(key) -> bool:
+    return jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+
+
+def _key_impl(key) -> str:
+    if _is_typed(key):
+        return str(jax.random.key_impl(key))
+    return str(jax.config.jax_default_prng_impl)  # what a raw key is drawn with
 
 
 def run_once_options(arg) -> dict | None:
@@ -129,8 +143,15 @@ def run_once_options(arg) -> dict | None:
     return None if isinstance(arg, jax.core.Tracer) else RUN_ONCE_OPTIONS
 
 
-def _init_program(model, shape: tuple[int, ...], top_level: bool):
+def _init_program(model, shape: tuple[int, ...], impl: str | None):
+    """The jitted init; `impl`: it takes raw key data of that PRNG implementation (a
+    top-level program, compiled with RUN_ONCE_OPTIONS), None: the keys as given."""
+
     def init(params_rng, dropout_rng):
+        if impl is not None:
+            params_rng, dropout_rng = (
+                jax.random.wrap_key_data(k, impl=impl) for k in (params_rng, dropout_rng)
+            )
         variables = model.init(
             {"params": params_rng, "dropout": dropout_rng},
             jnp.zeros(shape, jnp.float32),
@@ -140,7 +161,7 @@ def _init_program(model, shape: tuple[int, ...], top_level: bool):
 
     # Jitted even when called eagerly (a notebook, a test): run op by op, the init forward
     # dispatches every layer's ops one at a time, several times slower than one compile.
-    return jax.jit(init, compiler_options=RUN_ONCE_OPTIONS if top_level else None)
+    return jax.jit(init, compiler_options=None if impl is None else RUN_ONCE_OPTIONS)
 
 
 @functools.lru_cache(maxsize=32)  # the latest 32: compiled programs are held
