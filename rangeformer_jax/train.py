@@ -149,8 +149,12 @@ def initial_state(config, model, tx, mesh: Mesh, workdir, **load_options):
             load_options["state_dict"] = loaded.state_dict
         state, report = init_from(config, state, shardings, workdir, **load_options)
         return state, shardings, report
-    as_dtype = lambda x, a: np.asarray(x, a.dtype)  # noqa: E731
-    variables = jax.tree.map(as_dtype, loaded.variables, shapes)
+    # in the shapes' structure and dtypes, as `_place` reads converted variables
+    treedef = jax.tree.structure(shapes)
+    leaves = treedef.flatten_up_to(loaded.variables)
+    variables = treedef.unflatten(
+        [np.asarray(x, a.dtype) for x, a in zip(leaves, jax.tree.leaves(shapes), strict=True)]
+    )
     state, shardings = create_train_state(config, model, tx, mesh, variables)
     _report(loaded.report, workdir)
     return state, shardings, loaded.report
