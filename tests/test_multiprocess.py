@@ -179,20 +179,44 @@ def _to_bucket(local: pathlib.Path, url: str) -> storage.URLPath:
     return remote
 
 
+def _freeze_process_1_in_the_step_4_save(root, workdir, *extra, attempts=3):
+    """(the two processes of a run, process 1 frozen (SIGSTOP) while the step-4 checkpoint
+    is being written, the step's unfinished directories). The save can complete in the
+    few milliseconds between seeing it in flight and freezing process 1: the run is then
+    started afresh, at most `attempts` times."""
+    for _ in range(attempts):
+        shutil.rmtree(workdir, ignore_errors=True)
+        procs = _start(2, root, workdir, *extra)
+        deadline = time.time() + TIMEOUT_S
+        while not (in_flight(workdir) and steps_done(workdir) == [2]):
+            assert procs[1].poll() is None, "the run ended before its step-4 save was caught"
+            assert time.time() < deadline
+            time.sleep(0.002)
+        procs[1].send_signal(signal.SIGSTOP)  # it cannot finish its part of the save now
+        half = [p.name for p in in_flight(workdir)]
+        if half:
+            return procs, half
+        for q in procs:
+            q.kill()
+        _wait(procs)
+    pytest.fail(f"the step-4 save completed before process 1 stopped, {attempts} times")
+
+
 @pytest.fixture(scope="module")
 def runs(synthetic_root, tmp_path_factory, request):
     """(two processes' workdir, one process's workdir, logs, the bucket's workdir), 4 steps
     each. The two-process run loses a process: process 1 is frozen, then killed, while the
     step-4 checkpoint is being written (checked to be unfinished: orbax's temporary
-    directory); process 0 must stop on its own. What it left goes to a bucket as a pod's
-    run keeps it (`_to_bucket`: step 4 an upload cut short), and both processes are
-    started again there as SLURM starts a job's tasks (only srun's variables, no
-    coordinator, count or id of ours: jax reads them from SLURM_STEP_NODELIST,
-    SLURM_JOB_ID, SLURM_NTASKS, SLURM_PROCID) and finish the run with --workdir=gs://...:
-    each stages the bucket's steps on its own disk, process 0 alone writes. The bucket is
-    then copied back to the local workdir for the checks; the one-process reference
-    trains meanwhile. logs: "lost" (what the loss left: process 0's exit status, seconds
-    to stop, log, and the checkpoints then) and "two" (the restart's two processes).
+    directory; `_freeze_process_1_in_the_step_4_save`); process 0 must stop on its own. What
+    it left goes to a bucket as a pod's run keeps it (`_to_bucket`: step 4 an upload cut
+    short), and both processes are started again there as SLURM starts a job's tasks (only
+    srun's variables, no coordinator, count or id of ours: jax reads them from
+    SLURM_STEP_NODELIST, SLURM_JOB_ID, SLURM_NTASKS, SLURM_PROCID) and finish the run with
+    --workdir=gs://...: each stages the bucket's steps on its own disk, process 0 alone
+    writes. The bucket is then copied back to the local workdir for the checks; the
+    one-process reference trains meanwhile. logs: "lost" (what the loss left: process 0's exit
+    status, seconds to stop, log, and the checkpoints then) and "two" (the restart's two
+    processes).
     Without the bucket extra the restart runs on local disk (the bucket's workdir is then
     the local one)."""
     try:
@@ -203,15 +227,7 @@ def runs(synthetic_root, tmp_path_factory, request):
     base = tmp_path_factory.mktemp("multiprocess")
     two, one = base / "two", base / "one"
     tb = "--config.train.tensorboard=True"
-    procs = _start(2, synthetic_root, two, tb)
-    deadline = time.time() + TIMEOUT_S
-    while not (in_flight(two) and steps_done(two) == [2]):
-        assert procs[1].poll() is None, "the run ended before its step-4 save was caught"
-        assert time.time() < deadline
-        time.sleep(0.002)
-    procs[1].send_signal(signal.SIGSTOP)  # it cannot finish its part of the save now
-    half = [p.name for p in in_flight(two)]
-    assert half, "the save completed before process 1 stopped"
+    procs, half = _freeze_process_1_in_the_step_4_save(synthetic_root, two, tb)
     procs[1].send_signal(signal.SIGKILL)
     t0 = time.time()
     (rc0, log0), _ = _wait(procs)
