@@ -132,15 +132,17 @@ def abstract_train_state(config, model, tx, mesh: Mesh) -> tuple[TrainState, Any
     return abstract, shardings
 
 
-def initial_state(config, model, tx, mesh: Mesh, workdir, **load_options):
+def initial_state(config, model, tx, mesh: Mesh, workdir, abstract=None, **load_options):
     """(the state a run starts from, its shardings, `model.init_from`'s report or None):
     the model's initialisation, with the weights of `model.init_from` over it (`init_from`).
     A source that holds every variable is converted against their shapes alone: the
     random initialisation it would replace is then never computed (its compile costs
-    seconds on a CPU). `load_options` go to `pretrained.load`."""
+    seconds on a CPU). `abstract`: `abstract_train_state`'s state, when the caller has it.
+    `load_options` go to `pretrained.load`."""
     if not config.model.init_from:
         return (*create_train_state(config, model, tx, mesh), None)
-    abstract, _ = abstract_train_state(config, model, tx, mesh)
+    if abstract is None:
+        abstract, _ = abstract_train_state(config, model, tx, mesh)
     shapes = {"params": abstract.params, "batch_stats": abstract.batch_stats}
     loaded = pretrained.load(config.model.init_from, config.model, shapes, **load_options)
     if loaded.missing:  # the leaves it lacks keep the model's initialisation
@@ -751,7 +753,7 @@ def setup(config: ml_collections.ConfigDict, workdir: str | os.PathLike) -> Run:
     state, shardings = abstract_train_state(config, model, tx, mesh)
     state, resumed = _restore(ckpt, state, shardings, loader)
     if not resumed:
-        state, shardings, _ = initial_state(config, model, tx, mesh, workdir)
+        state, shardings, _ = initial_state(config, model, tx, mesh, workdir, abstract=state)
     step_fn = make_train_step(config, model, tx, mesh, shardings)
     at = int(jax.device_get(state.step))
     mlog = MetricsLog(workdir, config.train.tensorboard, resumed_at=at if resumed else None)
